@@ -1,0 +1,1 @@
+"""Baselines: the 3DGS-Base control and adapters for external streaming methods."""

@@ -1,0 +1,1 @@
+"""FastFlowGS: streaming 4D Gaussian Splatting for large-displacement multi-view video."""

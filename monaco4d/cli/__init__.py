@@ -1,0 +1,1 @@
+"""The ``monaco4d`` command line: the one composition root that knows every package."""

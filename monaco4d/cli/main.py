@@ -1,0 +1,73 @@
+"""Entry point of the ``monaco4d`` console script.
+
+Each subcommand lives in its own module under ``monaco4d.cli`` exposing
+``add_arguments(parser)`` and ``run(args) -> int``. Command modules import only ``argparse`` at
+module level, so building the parser (and ``--help``) never imports torch, cv2 or the server.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from monaco4d import __version__
+
+# name -> (module, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "info": ("monaco4d.cli.cmd_info", "summarise a dataset root: sequences, cameras, frames"),
+    "validate": ("monaco4d.cli.cmd_validate", "check a dataset root against the Monaco4D format"),
+    "synth": ("monaco4d.cli.cmd_synth", "render a synthetic Monaco4D dataset with full ground truth"),
+    "stats": ("monaco4d.cli.cmd_stats", "per-camera displacement statistics of a dataset"),
+    "eval": ("monaco4d.cli.cmd_eval", "score a submission against ground truth"),
+    "validate-submission": ("monaco4d.cli.cmd_validate_submission", "check a submission's layout"),
+    "pack": ("monaco4d.cli.cmd_pack", "cut a dataset root into split shards with a manifest"),
+    "download": ("monaco4d.cli.cmd_download", "download dataset splits from mirrors"),
+    "verify": ("monaco4d.cli.cmd_verify", "re-hash downloaded content against its manifest"),
+    "serve": ("monaco4d.cli.cmd_serve", "run the leaderboard server"),
+    "worker": ("monaco4d.cli.cmd_worker", "run a leaderboard scoring worker (Celery)"),
+    "db": ("monaco4d.cli.cmd_db", "leaderboard database migrations"),
+    "admin": ("monaco4d.cli.cmd_admin", "leaderboard administration"),
+    "submit": ("monaco4d.cli.cmd_submit", "upload a submission to a leaderboard server"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="monaco4d", description="Monaco4D dataset toolkit, benchmark and leaderboard."
+    )
+    parser.add_argument("--version", action="version", version=f"monaco4d {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (module_name, help_text) in COMMANDS.items():
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as err:
+            if err.name != module_name:
+                raise
+            continue  # a command whose module is not part of this build
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        module.add_arguments(p)
+        p.set_defaults(_run=module.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "_run", None):
+        parser.print_help()
+        return 2
+    from monaco4d.errors import Monaco4DError
+
+    try:
+        return int(args._run(args) or 0)
+    except Monaco4DError as err:
+        print(f"monaco4d {args.command}: error: {err}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"monaco4d {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
