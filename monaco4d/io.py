@@ -230,7 +230,9 @@ def read_image(path: str | Path) -> np.ndarray:
     if inp is None:
         raise FormatError(path, f"cannot open image ({oiio.geterror().strip() or 'unknown format'})")
     try:
-        pixels = inp.read_image()
+        # read_image() with no format converts to float; ask for the stored type instead.
+        fmt = inp.spec().format
+        pixels = inp.read_image(str(fmt))
     finally:
         inp.close()
     if pixels is None:
