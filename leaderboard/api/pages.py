@@ -1,0 +1,171 @@
+"""Server-rendered pages: leaderboard, login, team page, submission detail with frame viewer."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+from fastapi import APIRouter, Depends, Form, HTTPException, Query, Request
+from fastapi.responses import HTMLResponse, RedirectResponse, Response
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from leaderboard.api.deps import COOKIE, get_session, optional_team
+from leaderboard.models import Phase, Submission, Team
+from leaderboard.services import tokens
+from leaderboard.services.board import PAPER, SCORED_HERE, board_stamp, rows_for_phase
+from leaderboard.services.plots import frame_curves, svg_polyline_plot
+from leaderboard.services.results import COLUMNS, sequence_metrics
+from leaderboard.services.submissions import latest_result
+
+router = APIRouter(include_in_schema=False)
+_SAFE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
+
+
+def _render(request: Request, name: str, **ctx) -> HTMLResponse:
+    return request.app.state.templates.TemplateResponse(request, name, ctx)
+
+
+@router.get("/", response_class=HTMLResponse)
+def leaderboard_page(request: Request, phase: str | None = Query(None, max_length=64),
+                     sort: str = Query("psnr", max_length=32), order: str = Query("desc", pattern="^(asc|desc)$"),
+                     metric_version: str | None = Query(None, max_length=32), session: Session = Depends(get_session),
+                     team: Team | None = Depends(optional_team)):
+    phases = list(session.scalars(select(Phase).order_by(Phase.name)))
+    settings = request.app.state.settings
+    names = [p.name for p in phases]
+    chosen = phase or (settings.default_phase if settings.default_phase in names else (names[0] if names else None))
+    current = next((p for p in phases if p.name == chosen), None)
+    if phase is not None and current is None:
+        raise HTTPException(404, f"unknown phase {phase!r}")
+    # the page only changes when a result or reference row is added: serve it from a small cache
+    # keyed by that stamp (one cheap aggregate query) instead of re-reading and re-rendering every row
+    cache: PageCache = request.app.state.page_cache
+    key = (board_stamp(session, current) if current else None, tuple(names), sort, order, metric_version,
+           team.name if team else None)
+    html = cache.get(key)
+    if html is None:
+        rows = rows_for_phase(session, current, metric_version, sort, order == "desc") if current else []
+        sequences = sorted({s for r in rows for s in r["sequences"]})
+        html = request.app.state.templates.get_template("leaderboard.html").render(
+            request=request, phases=phases, phase=current, rows=rows, columns=COLUMNS, sequences=sequences,
+            sort=sort, order=order, metric_version=metric_version, team=team, SCORED_HERE=SCORED_HERE, PAPER=PAPER)
+        cache.put(key, html)
+    return HTMLResponse(html)
+
+
+class PageCache:
+    """A bounded LRU of rendered pages (thread-safe enough: dict ops under the GIL + a lock)."""
+
+    def __init__(self, size: int = 256):
+        import threading
+        from collections import OrderedDict
+
+        self.size, self._d, self._lock = size, OrderedDict(), threading.Lock()
+
+    def get(self, key):
+        with self._lock:
+            if key in self._d:
+                self._d.move_to_end(key)
+                return self._d[key]
+        return None
+
+    def put(self, key, value) -> None:
+        with self._lock:
+            self._d[key] = value
+            self._d.move_to_end(key)
+            while len(self._d) > self.size:
+                self._d.popitem(last=False)
+
+
+@router.get("/login", response_class=HTMLResponse)
+def login_page(request: Request):
+    return _render(request, "login.html", error=None, team=None)
+
+
+@router.post("/login")
+def login(request: Request, token: str = Form(..., max_length=200), session: Session = Depends(get_session)):
+    team = tokens.authenticate(session, token, request.app.state.settings.token_pepper)
+    if team is None:
+        resp = _render(request, "login.html", error="invalid token", team=None)
+        resp.status_code = 401
+        return resp
+    resp = RedirectResponse("/team", status_code=303)
+    resp.set_cookie(COOKIE, token, httponly=True, samesite="strict", max_age=30 * 24 * 3600)
+    return resp
+
+
+@router.post("/logout")
+def logout():
+    resp = RedirectResponse("/", status_code=303)
+    resp.delete_cookie(COOKIE)
+    return resp
+
+
+@router.get("/team", response_class=HTMLResponse)
+def team_page(request: Request, team: Team | None = Depends(optional_team), session: Session = Depends(get_session)):
+    if team is None:
+        return RedirectResponse("/login", status_code=303)
+    rows = session.scalars(select(Submission).where(Submission.team_id == team.id)
+                           .order_by(Submission.created_at.desc()).limit(500)).all()
+    return _render(request, "team.html", team=team, submissions=rows)
+
+
+def _own_submission(session: Session, sub_id: str, team: Team | None) -> Submission:
+    sub = session.get(Submission, sub_id[:64])
+    if team is None or sub is None or sub.team_id != team.id:
+        raise HTTPException(404, "no such submission")
+    return sub
+
+
+@router.get("/submissions/{sub_id}", response_class=HTMLResponse)
+def submission_page(request: Request, sub_id: str, team: Team | None = Depends(optional_team),
+                    session: Session = Depends(get_session)):
+    sub = _own_submission(session, sub_id, team)
+    res = latest_result(sub)
+    curves = frame_curves(res.details) if res and res.details else {}
+    plot = svg_polyline_plot(curves) if curves else ""
+    frames: list[tuple[str, str, int]] = []
+    if sub.phase.public_gt:
+        root = request.app.state.settings.sandbox_dir / sub.id
+        for p in sorted(root.glob("*/*/*.png"))[:2000]:
+            if p.stem.isdigit():
+                frames.append((p.parent.parent.name, p.parent.name, int(p.stem)))
+    return _render(request, "submission.html", team=team, sub=sub, result=res, columns=COLUMNS,
+                   sequences=sequence_metrics(res.summary) if res else {}, plot=plot, frames=frames,
+                   all_results=list(sub.results))
+
+
+@router.get("/submissions/{sub_id}/frame")
+def submission_frame(request: Request, sub_id: str, seq: str = Query(..., max_length=128),
+                     cam: str = Query(..., max_length=128), frame: int = Query(..., ge=0, le=10_000_000),
+                     kind: str = Query("render", pattern="^(render|gt|error)$"),
+                     team: Team | None = Depends(optional_team), session: Session = Depends(get_session)):
+    """One frame of the viewer. GT and error images exist only for phases with public GT (dev)."""
+    sub = _own_submission(session, sub_id, team)
+    if not (_SAFE.match(seq) and _SAFE.match(cam)):
+        raise HTTPException(404, "no such frame")
+    if not sub.phase.public_gt:
+        raise HTTPException(404, "frames of hidden-GT phases are not viewable")
+    settings, phases = request.app.state.settings, request.app.state.phases
+    render = Path(settings.sandbox_dir) / sub.id / seq / cam / f"{frame:06d}.png"
+    spec = phases.get(sub.phase.name)
+    gt = spec.gt_root / seq / "rgb" / cam / f"{frame:06d}.png" if spec else None
+    if not render.is_file() or (kind != "render" and (gt is None or not gt.is_file())):
+        raise HTTPException(404, "no such frame")
+    from leaderboard.services.plots import error_png, png_bytes
+    from monaco4d.errors import FormatError
+    from monaco4d.io import png_header
+
+    try:
+        hdr = png_header(gt) if gt is not None and gt.is_file() else None
+        size = (hdr["width"], hdr["height"]) if hdr else None
+        if kind == "render":
+            data = png_bytes(render, size)
+        elif kind == "gt":
+            data = png_bytes(gt)
+        else:
+            data = error_png(render, gt)
+    except FormatError as err:
+        raise HTTPException(422, f"{seq}/{cam}/{frame:06d}.png: {err.problem}") from None
+    return Response(data, media_type="image/png")

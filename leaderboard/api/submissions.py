@@ -1,0 +1,163 @@
+"""/api/submissions: upload (multipart ``file``), status, list, cancel."""
+
+from __future__ import annotations
+
+import os
+import shutil
+
+from fastapi import APIRouter, Depends, Header, HTTPException, Query, Request
+from fastapi.responses import JSONResponse
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+from starlette.concurrency import run_in_threadpool
+
+from leaderboard.api.deps import get_session, require_team
+from leaderboard.models import Phase, Submission, Team, utcnow
+from leaderboard.schemas import SubmissionCreated, SubmissionList, SubmissionOut
+from leaderboard.services import quotas, uploads
+from leaderboard.services import submissions as subs
+
+UPLOAD_OPENAPI = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "required": ["file"],
+                    "properties": {"file": {"type": "string", "format": "binary",
+                                            "description": "the submission folder as .tar, .tar.gz or .zip"}},
+                }
+            }
+        },
+    }
+}
+
+
+def submission_out(sub: Submission) -> SubmissionOut:
+    res = subs.latest_result(sub)
+    return SubmissionOut(
+        id=sub.id, status=sub.status, error=sub.error, result=res.summary if res else None, phase=sub.phase.name,
+        metric_version=res.metric_version if res else None, sha256=sub.sha256, size_bytes=sub.size_bytes,
+        method_name=sub.method_name, failure_kind=sub.failure_kind, counts_quota=sub.counts_quota,
+        attempts=sub.attempts, created_at=sub.created_at, queued_at=sub.queued_at, started_at=sub.started_at,
+        finished_at=sub.finished_at,
+    )
+
+
+def _too_many(err: quotas.QuotaExceeded) -> HTTPException:
+    return HTTPException(429, str(err), headers={"Retry-After": str(err.retry_after)})
+
+
+def build_router(max_body_size: int) -> APIRouter:
+    router = APIRouter(prefix="/api/submissions", tags=["submissions"])
+
+    @router.post("", status_code=202, response_model=SubmissionCreated, openapi_extra=UPLOAD_OPENAPI,
+                 max_body_size=max_body_size,
+                 responses={401: {}, 404: {}, 409: {}, 413: {}, 415: {}, 422: {}, 429: {}})
+    async def create_submission(
+        request: Request,
+        phase: str | None = Query(None, max_length=64, description="phase name; default: the server's default"),
+        idempotency_key: str | None = Header(None, alias="Idempotency-Key", max_length=200),
+        team: Team = Depends(require_team),
+    ):
+        app = request.app
+        settings = app.state.settings
+        phase_name = phase or settings.default_phase
+        factory = app.state.factory
+
+        def _phase_and_precheck() -> int:
+            with factory() as s:
+                row = s.scalar(select(Phase).where(Phase.name == phase_name))
+                if row is None:
+                    raise HTTPException(404, f"unknown phase {phase_name!r}")
+                if idempotency_key is None:  # cheap early 429 before reading a large body
+                    now = utcnow()
+                    t = s.get(Team, team.id)
+                    limit = quotas.limit_for(t, settings.daily_quota)
+                    if quotas.used_today(s, team.id, now) >= limit:
+                        raise _too_many(quotas.QuotaExceeded(limit, quotas.retry_after_s(now)))
+                return row.id
+
+        phase_id = await run_in_threadpool(_phase_and_precheck)
+        try:
+            staged = await uploads.stage_multipart(request.headers.get("content-type"), request.stream(),
+                                                   settings.uploads_dir)
+        except uploads.UploadError as err:
+            raise HTTPException(err.status, err.detail) from None
+        sub_id = subs.new_submission_id()
+        try:
+            return await run_in_threadpool(_accept, app, team, phase_id, staged, sub_id, idempotency_key)
+        finally:
+            staged.discard()
+
+    @router.get("", response_model=SubmissionList, responses={401: {}})
+    def list_submissions(team: Team = Depends(require_team), session: Session = Depends(get_session),
+                         limit: int = Query(100, ge=1, le=1000)):
+        rows = session.scalars(select(Submission).where(Submission.team_id == team.id)
+                               .order_by(Submission.created_at.desc()).limit(limit)).all()
+        return SubmissionList(submissions=[submission_out(r) for r in rows])
+
+    @router.get("/{submission_id}", response_model=SubmissionOut, responses={401: {}, 404: {}})
+    def get_submission(submission_id: str, team: Team = Depends(require_team),
+                       session: Session = Depends(get_session)):
+        sub = session.get(Submission, submission_id[:64])
+        if sub is None or sub.team_id != team.id:  # another team's submission does not exist for you
+            raise HTTPException(404, "no such submission")
+        return submission_out(sub)
+
+    @router.post("/{submission_id}/cancel", response_model=SubmissionOut, responses={401: {}, 404: {}, 409: {}})
+    def cancel_submission(submission_id: str, team: Team = Depends(require_team),
+                          session: Session = Depends(get_session)):
+        sub = session.get(Submission, submission_id[:64])
+        if sub is None or sub.team_id != team.id:
+            raise HTTPException(404, "no such submission")
+        session.rollback()
+        if not subs.cancel(session, sub.id, team.id):
+            raise HTTPException(409, f"submission is {sub.status}; only uploaded/queued/scoring can be cancelled")
+        session.expire_all()
+        return submission_out(session.get(Submission, sub.id))
+
+    return router
+
+
+def _accept(app, team: Team, phase_id: int, staged: uploads.Staged, sub_id: str, key: str | None):
+    """Synchronous tail of the upload: idempotency, extraction, quota-checked insert, queue."""
+    settings, factory = app.state.settings, app.state.factory
+    if key is not None:
+        with factory() as s:
+            old = subs.find_by_key(s, team.id, key)
+            if old is not None:
+                if old.sha256 != staged.sha256:
+                    raise HTTPException(409, "this Idempotency-Key was used for a different upload")
+                return JSONResponse({"id": old.id, "status": old.status}, status_code=202)
+    try:
+        sub_dir = uploads.extract_submission(staged.path, sub_id, settings, staged.filename)
+    except uploads.UploadError as err:
+        raise HTTPException(err.status, err.detail) from None
+    try:
+        method_name, method = uploads.read_method(sub_dir)
+        new = subs.NewSubmission(id=sub_id, team_id=team.id, phase_id=phase_id, sha256=staged.sha256,
+                                 size_bytes=staged.size, filename=staged.filename,
+                                 archive_kind=uploads.sniff_kind(staged.path), method_name=method_name,
+                                 method=method, idempotency_key=key)
+        with factory() as s:
+            try:
+                sub, created = subs.insert_with_quota(s, new, settings.daily_quota)
+            except quotas.QuotaExceeded as err:
+                raise _too_many(err) from None
+            except subs.IdempotencyConflict:
+                raise HTTPException(409, "this Idempotency-Key was used for a different upload") from None
+        if not created:
+            shutil.rmtree(sub_dir, ignore_errors=True)
+            return JSONResponse({"id": sub.id, "status": sub.status}, status_code=202)
+    except BaseException:
+        shutil.rmtree(sub_dir, ignore_errors=True)
+        raise
+    # keep the original archive (audit, re-extraction); the row is committed, so a crash from here on
+    # leaves an `uploaded` row the sweeper promotes to queued
+    os.replace(staged.path, settings.uploads_dir / f"{sub_id}.{new.archive_kind}")
+    with factory() as s:
+        subs.mark_queued(s, sub_id)
+    app.state.dispatch([sub_id])  # only after commit: a worker must find the row
+    return JSONResponse({"id": sub_id, "status": "queued"}, status_code=202)

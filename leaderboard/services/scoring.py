@@ -1,0 +1,162 @@
+"""Scoring one submission: claim -> sandboxed subprocess -> store result, with lease heartbeats.
+
+Used unchanged by the in-process pool, the DB-polling worker and the Celery task, so every path
+scores the same way. The child runs ``monaco4d.evaluation.evaluate`` with RLIMIT_CPU / RLIMIT_AS
+set, in its own session (killable as a group) and with PDEATHSIG so it dies with its worker.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from sqlalchemy.orm import Session, sessionmaker
+
+from leaderboard.config import Settings
+from leaderboard.models import PLATFORM_FAULT, USER_FAULT, Submission
+from leaderboard.services import submissions as subs
+from leaderboard.services.phases import PhaseSpec
+
+log = logging.getLogger("leaderboard.scoring")
+
+
+@dataclass
+class Outcome:
+    status: str  # ok | invalid | limit | platform | lost
+    summary: dict | None = None
+    details: dict | None = None
+    metric_version: str | None = None
+    error: str | None = None
+
+
+def _limits(cpu_s: int, mem_bytes: int) -> Callable[[], None]:
+    def apply() -> None:  # runs in the child between fork and exec
+        import resource
+
+        os.setsid()
+        resource.setrlimit(resource.RLIMIT_CPU, (cpu_s, cpu_s + 5))
+        resource.setrlimit(resource.RLIMIT_AS, (mem_bytes, mem_bytes))
+        try:  # die with the worker (Linux): a killed worker leaves no orphan scoring on
+            import ctypes
+
+            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+        except OSError:
+            pass
+
+    return apply
+
+
+def _kill_group(proc: subprocess.Popen) -> None:
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)
+    except ProcessLookupError:
+        pass
+    proc.wait()
+
+
+def run_child(sub_dir: Path, gt_root: Path, work: Path, sequences: list[str] | None, settings: Settings,
+              keep_going: Callable[[], bool]) -> Outcome:
+    """Score in a subprocess. ``keep_going`` is called every heartbeat; False aborts (lease lost)."""
+    work.mkdir(parents=True, exist_ok=True)
+    out = work / "outcome.json"
+    cmd = [sys.executable, "-m", "leaderboard.workers.score_child", "--submission", str(sub_dir), "--gt",
+           str(gt_root), "--out", str(out), "--vmaf", str(int(settings.vmaf)),
+           "--sequences", ",".join(sequences or []), "--delay", str(settings.scoring_delay_s)]
+    stderr_path = work / "stderr.txt"
+    with open(stderr_path, "wb") as err_fh:
+        proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=err_fh, stderr=err_fh,
+                                preexec_fn=_limits(settings.score_cpu_seconds, settings.score_memory_bytes))
+        deadline = time.monotonic() + settings.score_wall_seconds
+        try:
+            while True:
+                try:
+                    rc = proc.wait(timeout=settings.heartbeat_s)
+                    break
+                except subprocess.TimeoutExpired:
+                    pass
+                if not keep_going():
+                    _kill_group(proc)
+                    return Outcome("lost", error="lease lost")
+                if time.monotonic() > deadline:
+                    _kill_group(proc)
+                    return Outcome("limit", error=f"scoring exceeded the wall-clock limit of "
+                                                  f"{settings.score_wall_seconds} s")
+        except BaseException:
+            _kill_group(proc)
+            raise
+    data = None
+    if out.is_file():
+        try:
+            data = json.loads(out.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            data = None
+    if rc == 0 and data and data.get("status") == "ok":
+        return Outcome("ok", data["summary"], data.get("details"), data["metric_version"])
+    if data and data.get("status") == "invalid":
+        return Outcome("invalid", error="\n".join(data.get("problems") or ["invalid submission"]))
+    if data and data.get("status") == "limit":
+        return Outcome("limit", error=data.get("error"))
+    if rc in (-signal.SIGXCPU, -signal.SIGKILL) and _cpu_exhausted(proc):
+        return Outcome("limit", error=f"scoring exceeded the CPU-time limit of {settings.score_cpu_seconds} s")
+    tail = stderr_path.read_text(encoding="utf-8", errors="replace")[-2000:] if stderr_path.exists() else ""
+    return Outcome("platform", error=f"scoring process exited with status {rc}: {tail.strip()[-500:]}")
+
+
+def _cpu_exhausted(proc: subprocess.Popen) -> bool:
+    return proc.returncode == -signal.SIGXCPU
+
+
+def score_submission(factory: sessionmaker[Session], settings: Settings, phases: dict[str, PhaseSpec],
+                     sub_id: str, owner: str, claimed: bool = False) -> str:
+    """Score one submission end to end; returns the resulting state (or "skipped" / "lost")."""
+    with factory() as s:
+        if not claimed and not subs.claim(s, sub_id, owner, settings.lease_seconds):
+            return "skipped"  # finished, cancelled, or owned by a live worker: a duplicate delivery
+        sub = s.get(Submission, sub_id)
+        assert sub is not None
+        phase_name, seq_hint = sub.phase.name, list(sub.phase.sequences or [])
+    spec = phases.get(phase_name)
+    if spec is None:
+        with factory() as s:
+            return subs.release_for_retry(s, sub_id, owner, f"this worker has no ground truth for phase "
+                                          f"{phase_name!r}", settings.max_attempts)
+    sub_dir = settings.sandbox_dir / sub_id
+    if not sub_dir.is_dir():
+        with factory() as s:
+            subs.fail(s, sub_id, owner, "the uploaded files are missing on the server; please submit again "
+                      "(not counted against your quota)", PLATFORM_FAULT)
+        return "failed"
+    work = Path(settings.data_dir) / "work" / f"{sub_id}-{owner.replace('/', '_')}"
+
+    def keep_going() -> bool:
+        with factory() as hs:
+            return subs.heartbeat(hs, sub_id, owner, settings.lease_seconds)
+
+    try:
+        outcome = run_child(sub_dir, spec.gt_root, work, list(spec.sequences) or seq_hint or None, settings,
+                            keep_going)
+    except Exception as err:  # our bug or the machine: not the team's fault
+        log.exception("scoring %s crashed", sub_id)
+        outcome = Outcome("platform", error=f"{type(err).__name__}: {err}")
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    with factory() as s:
+        if outcome.status == "ok":
+            assert outcome.summary is not None and outcome.metric_version is not None
+            ok = subs.finish(s, sub_id, owner, outcome.metric_version, outcome.summary, outcome.details)
+            return "finished" if ok else "lost"
+        if outcome.status in ("invalid", "limit"):
+            return "failed" if subs.fail(s, sub_id, owner, outcome.error or "", USER_FAULT) else "lost"
+        if outcome.status == "lost":
+            return "lost"
+        log.warning("platform failure scoring %s: %s", sub_id, outcome.error)
+        return subs.release_for_retry(s, sub_id, owner, outcome.error or "", settings.max_attempts)

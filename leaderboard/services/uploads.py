@@ -1,0 +1,230 @@
+"""Upload staging: stream the multipart ``file`` field to disk while hashing, then extract safely.
+
+FastAPI's form parsing has no file-size cap, so the upload route reads the raw body itself (the
+route's ``max_body_size`` caps the whole request -> 413) and feeds python-multipart's streaming
+parser; file bytes go straight to a temporary file in the uploads directory, hashed on the way.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import secrets
+import shutil
+from collections.abc import AsyncIterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import anyio
+from python_multipart.multipart import MultipartParser, parse_options_header
+
+from leaderboard.config import Settings
+
+FIELD = "file"
+MAX_OTHER_FIELD_BYTES = 64 * 1024
+ALLOWED_SUFFIXES = {".png", ".json"}
+
+
+class UploadError(Exception):
+    def __init__(self, status: int, detail: str):
+        self.status, self.detail = status, detail
+        super().__init__(detail)
+
+
+@dataclass
+class Staged:
+    path: Path
+    sha256: str
+    size: int
+    filename: str
+    fields: dict[str, str] = field(default_factory=dict)
+
+    def discard(self) -> None:
+        self.path.unlink(missing_ok=True)
+
+
+class _Collector:
+    """python-multipart callbacks -> (current part name, pending file bytes)."""
+
+    def __init__(self) -> None:
+        self.header_field = b""
+        self.header_value = b""
+        self.headers: dict[bytes, bytes] = {}
+        self.name: str | None = None
+        self.filename = ""
+        self.pending: list[bytes] = []
+        self.file_parts = 0
+        self.file_done = False
+        self.other: dict[str, bytearray] = {}
+        self.ended = False
+
+    def on_part_begin(self) -> None:
+        self.headers, self.name = {}, None
+
+    def on_header_field(self, data: bytes, start: int, end: int) -> None:
+        self.header_field += data[start:end]
+
+    def on_header_value(self, data: bytes, start: int, end: int) -> None:
+        self.header_value += data[start:end]
+
+    def on_header_end(self) -> None:
+        self.headers[self.header_field.lower()] = self.header_value
+        self.header_field, self.header_value = b"", b""
+
+    def on_headers_finished(self) -> None:
+        _, opts = parse_options_header(self.headers.get(b"content-disposition", b""))
+        self.name = opts.get(b"name", b"").decode("utf-8", "replace")
+        self.filename = opts.get(b"filename", b"").decode("utf-8", "replace") if self.name == FIELD else self.filename
+        if self.name == FIELD:
+            self.file_parts += 1
+            if self.file_parts > 1:
+                raise UploadError(422, "more than one 'file' field")
+        else:
+            self.other.setdefault(self.name, bytearray())
+
+    def on_part_data(self, data: bytes, start: int, end: int) -> None:
+        if self.name == FIELD:
+            self.pending.append(bytes(data[start:end]))
+        elif self.name is not None:
+            buf = self.other[self.name]
+            buf += data[start:end]
+            if len(buf) > MAX_OTHER_FIELD_BYTES:
+                raise UploadError(413, f"form field {self.name!r} is too large")
+
+    def on_part_end(self) -> None:
+        if self.name == FIELD:
+            self.file_done = True
+
+    def on_end(self) -> None:
+        self.ended = True
+
+
+async def stage_multipart(content_type: str | None, body: AsyncIterator[bytes], uploads_dir: Path) -> Staged:
+    """Stream the request body into ``uploads_dir/.incoming-*``; returns path, sha256 and size."""
+    ctype, opts = parse_options_header(content_type or "")
+    if ctype != b"multipart/form-data" or not opts.get(b"boundary"):
+        raise UploadError(415, "expected a multipart/form-data body with the archive in field 'file'")
+    col = _Collector()
+    try:
+        parser = MultipartParser(opts[b"boundary"], callbacks=_bound(col))
+    except Exception as err:
+        raise UploadError(400, f"malformed multipart boundary: {err}") from None
+    uploads_dir.mkdir(parents=True, exist_ok=True)
+    path = uploads_dir / f".incoming-{secrets.token_hex(8)}"
+    digest, size = hashlib.sha256(), 0
+    fh = await anyio.to_thread.run_sync(open, path, "xb")
+    try:
+        async for chunk in body:
+            try:
+                parser.write(chunk)
+            except UploadError:
+                raise
+            except Exception as err:  # python-multipart's parse errors
+                raise UploadError(400, f"malformed multipart body: {err}") from None
+            if col.pending:
+                data = b"".join(col.pending)
+                col.pending.clear()
+                digest.update(data)
+                size += len(data)
+                await anyio.to_thread.run_sync(fh.write, data)
+        try:
+            parser.finalize()
+        except Exception as err:
+            raise UploadError(400, f"malformed multipart body: {err}") from None
+        await anyio.to_thread.run_sync(fh.close)
+        if not col.file_parts or not col.file_done:
+            raise UploadError(422, "multipart field 'file' is missing or incomplete")
+        if size == 0:
+            raise UploadError(422, "the uploaded file is empty")
+        fields = {k: v.decode("utf-8", "replace") for k, v in col.other.items()}
+        return Staged(path, digest.hexdigest(), size, os.path.basename(col.filename)[:255], fields)
+    except BaseException:
+        fh.close()
+        path.unlink(missing_ok=True)
+        raise
+
+
+def _bound(col: _Collector) -> dict:
+    names = ["on_part_begin", "on_part_data", "on_part_end", "on_header_field", "on_header_value",
+             "on_header_end", "on_headers_finished", "on_end"]
+    return {n: getattr(col, n) for n in names}
+
+
+def archive_limits(settings: Settings):
+    from monaco4d.archive import ArchiveLimits
+
+    return ArchiveLimits(max_members=settings.archive_max_members,
+                         max_member_bytes=settings.archive_max_member_bytes,
+                         max_total_bytes=settings.archive_max_total_bytes, max_ratio=settings.archive_max_ratio)
+
+
+def sniff_kind(path: Path) -> str:
+    with open(path, "rb") as fh:
+        head = fh.read(4)
+    return "zip" if head.startswith(b"PK") else ("tar.gz" if head.startswith(b"\x1f\x8b") else "tar")
+
+
+def extract_submission(archive: Path, sub_id: str, settings: Settings, display_name: str) -> Path:
+    """Safely extract into the sandbox ``<data>/submissions/<sub_id>``; returns that directory.
+
+    An archive holding one top-level folder with ``submission.json`` in it is unwrapped. Raises
+    UploadError(422) for unsafe or corrupt archives; nothing is left behind on failure.
+    """
+    from monaco4d.archive import UnsafeArchiveError, safe_extract
+
+    sandbox = Path(settings.sandbox_dir)
+    sandbox.mkdir(parents=True, exist_ok=True)
+    staging = sandbox / f".x-{sub_id}"
+    final = sandbox / sub_id
+    try:
+        safe_extract(archive, staging, limits=archive_limits(settings), allowed_suffixes=ALLOWED_SUFFIXES)
+    except UnsafeArchiveError as err:
+        shutil.rmtree(staging, ignore_errors=True)
+        # never echo server paths: name the upload as the client named it
+        msg = str(err).replace(str(archive), display_name or "upload")
+        raise UploadError(422, f"unsafe or unreadable archive: {msg}") from None
+    root = staging
+    if not (staging / "submission.json").exists():
+        entries = list(staging.iterdir())
+        if len(entries) == 1 and entries[0].is_dir() and (entries[0] / "submission.json").is_file():
+            root = entries[0]
+    os.replace(root, final)
+    shutil.rmtree(staging, ignore_errors=True)
+    return final
+
+
+def read_method(sub_dir: Path) -> tuple[str, dict]:
+    """(method name, {"method":..., "hardware":..., "sequences":...}) from submission.json, tolerant:
+    a malformed file is reported by the scorer's validation, not here."""
+    try:
+        data = json.loads((sub_dir / "submission.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return "", {}
+    if not isinstance(data, dict):
+        return "", {}
+    method = data.get("method") if isinstance(data.get("method"), dict) else {}
+    name = method.get("name") if isinstance(method.get("name"), str) else ""
+    keep = {k: data.get(k) for k in ("method", "hardware", "sequences") if k in data}
+    return name, keep
+
+
+def remove_stale_staging(settings: Settings, max_age_s: float = 3600.0) -> list[Path]:
+    """Delete half-received uploads and half-extracted sandboxes left by a crashed server.
+
+    Age-based, so it is safe while other servers sharing the data directory are mid-upload."""
+    import time
+
+    cutoff = time.time() - max_age_s
+    removed: list[Path] = []
+    for pattern, base in ((".incoming-*", Path(settings.uploads_dir)), (".x-*", Path(settings.sandbox_dir))):
+        if not base.is_dir():
+            continue
+        for p in base.glob(pattern):
+            try:
+                if p.lstat().st_mtime < cutoff:
+                    shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
+                    removed.append(p)
+            except OSError:
+                pass
+    return removed
