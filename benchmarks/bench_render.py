@@ -132,46 +132,50 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true", help="only 160x90 with 2k and 10k Gaussians")
     ap.add_argument("--brute-budget-s", type=float, default=60.0, help="skip brute force above this estimate")
     ap.add_argument("--dense-max-elements", type=float, default=6e7, help="skip dense tiles above this block size")
+    ap.add_argument("--threads", type=int, default=0, help="torch.set_num_threads (0 = leave the default)")
     ap.add_argument("--memory-child", nargs=3, type=int, metavar=("W", "H", "N"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.memory_child:
         peak_memory_child(*args.memory_child)
         return 0
+    if args.threads:
+        torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, reps {args.reps}")
     sizes = [(160, 90), (320, 180)] if not args.quick else [(160, 90)]
     counts = [2000, 10000, 50000] if not args.quick else [2000, 10000]
+    # one small scene where the brute-force reference can actually run within the budget
+    cases = [(160, 90, 300)] + [(W, H, N) for W, H in sizes for N in counts]
     hdr = f"{'res':>8} {'N':>6} {'contrib/px':>10} {'torch ms (min)':>16} {'cpu ms':>7} {'dense ms':>10} {'x dense':>8} {'brute ms':>10} {'x brute':>8}"  # noqa: E501
     print(hdr)
-    for W, H in sizes:
-        for N in counts:
-            params, vm, K = make_scene(N, W, H)
-            st = scene_stats(params, vm, K, W, H)
-            med, mn, cpu = _time(_fwd_bwd_torch(params, vm, K, W, H), args.reps)
-            dense = "skipped"
-            x_dense = "-"
-            n_el = _dense_block_elements(params, vm, K, W, H)
-            if n_el <= args.dense_max_elements:
-                dmed, _, _ = _time(_fwd_bwd_dense(params, vm, K, W, H), max(1, args.reps // 2))
-                dense, x_dense = f"{dmed:.0f}", f"{dmed / med:.1f}"
-            else:
-                dense = f"skip({n_el / 1e6:.0f}M)"
-            brute, x_brute = "skipped", "-"
-            # brute force costs ~ N * H * W; calibrate on a 200-Gaussian run
-            small, svm, sK = make_scene(200, W, H)
-            t0 = time.perf_counter()
-            _fwd_bwd_brute(small, svm, sK, W, H)()
-            est = (time.perf_counter() - t0) * N / 200
-            if est <= args.brute_budget_s:
-                bmed, _, _ = _time(_fwd_bwd_brute(params, vm, K, W, H), 1)
-                brute, x_brute = f"{bmed:.0f}", f"{bmed / med:.0f}"
-            else:
-                brute = f"~{est:.0f}s est"
-                x_brute = f"~{1e3 * est / med:.0f}"
-            print(
-                f"{W}x{H:<4} {N:>6} {st['contributors_per_px']:>10.1f} {med:>9.1f} ({mn:>5.1f}) {cpu:>7.0f} "
-                f"{dense:>10} {x_dense:>8} {brute:>10} {x_brute:>8}",
-                flush=True,
-            )
+    for W, H, N in cases:
+        params, vm, K = make_scene(N, W, H)
+        st = scene_stats(params, vm, K, W, H)
+        med, mn, cpu = _time(_fwd_bwd_torch(params, vm, K, W, H), args.reps)
+        dense = "skipped"
+        x_dense = "-"
+        n_el = _dense_block_elements(params, vm, K, W, H)
+        if n_el <= args.dense_max_elements:
+            dmed, _, _ = _time(_fwd_bwd_dense(params, vm, K, W, H), max(1, args.reps // 2))
+            dense, x_dense = f"{dmed:.0f}", f"{dmed / med:.1f}"
+        else:
+            dense = f"skip({n_el / 1e6:.0f}M)"
+        brute, x_brute = "skipped", "-"
+        # brute force costs ~ N * H * W; calibrate on a 200-Gaussian run
+        small, svm, sK = make_scene(200, W, H)
+        t0 = time.perf_counter()
+        _fwd_bwd_brute(small, svm, sK, W, H)()
+        est = (time.perf_counter() - t0) * N / 200
+        if est <= args.brute_budget_s:
+            bmed, _, _ = _time(_fwd_bwd_brute(params, vm, K, W, H), 1)
+            brute, x_brute = f"{bmed:.0f}", f"{bmed / med:.0f}"
+        else:
+            brute = f"~{est:.0f}s est"
+            x_brute = f"~{1e3 * est / med:.0f}"
+        print(
+            f"{W}x{H:<4} {N:>6} {st['contributors_per_px']:>10.1f} {med:>9.1f} ({mn:>5.1f}) {cpu:>7.0f} "
+            f"{dense:>10} {x_dense:>8} {brute:>10} {x_brute:>8}",
+            flush=True,
+        )
     if not args.quick:
         res = subprocess.run(
             [sys.executable, __file__, "--memory-child", "320", "180", "50000"],

@@ -159,6 +159,10 @@ class _Writer:
         for d in reversed(missing):
             try:
                 d.mkdir()
+            except FileExistsError:
+                if not d.is_dir() or d.is_symlink():
+                    raise UnsafeArchiveError(self.archive, None, f"destination {d} is not a directory") from None
+                continue  # created concurrently by someone else: theirs, never ours to remove
             except OSError as err:
                 raise ArchiveWriteError(d, err) from None
             self.dirs.append(d)

@@ -32,17 +32,21 @@ PAD_LOGIT = -1e4  # exp(-1e4) == 0: padding rows never contribute
 
 
 def _chunk_forward(Qp: Tensor, lanes: Tensor) -> dict[str, Tensor]:
-    """Alphas, transmittances and blending weights of one bucket; all [T_c, L_c, P]."""
-    a_raw = torch.exp(Qp @ lanes)  # o * exp(-sigma)
-    a = a_raw.clamp_max(ALPHA_MAX).masked_fill_(a_raw < ALPHA_MIN, 0.0)
+    """Alphas (as blended: 0 where skipped or after the stop), transmittances in front and blending
+    weights of one bucket; all [T_c, L_c, P]."""
+    a = torch.exp(Qp @ lanes)  # o * exp(-sigma)
+    # skip alpha < 1/255: threshold() zeroes x <= t, so t is the float just below 1/255
+    a = F.threshold(a, _below(ALPHA_MIN, a.dtype), 0.0).clamp_max_(ALPHA_MAX)
     L = torch.log1p(-a)
     log_incl = torch.cumsum(L, 1)
     a.masked_fill_(log_incl <= LOG_T_STOP, 0.0)  # rows after the stop do not exist for this pixel
     T_excl = torch.exp(log_incl.sub_(L))
-    w = a * T_excl
-    # gradient flows through alpha only where it was neither skipped, stopped nor clamped (a == a_raw)
-    g_araw = a_raw.masked_fill_(a != a_raw, 0.0)
-    return {"a": a, "T_excl": T_excl, "w": w, "g_araw": g_araw}
+    return {"a": a, "T_excl": T_excl, "w": a * T_excl}
+
+
+def _below(x: float, dtype: torch.dtype) -> float:
+    t = torch.tensor(x, dtype=dtype)
+    return float(torch.nextafter(t, torch.zeros_like(t)))
 
 
 def _topk_chunk(w: Tensor, rows: Tensor, row_ids: Tensor, k: int) -> tuple[Tensor, Tensor]:
@@ -86,7 +90,8 @@ class CompositeRows(torch.autograd.Function):
         tk_w = torch.zeros(n_pix + 1, K, dtype=dt, device=dev)
         lanes = plan.lanes.to(dt)
         row_ids = F.pad(plan.row_gauss % n_gauss, (0, 1), value=-1) if K else None
-        saved = []
+        saved: list[tuple[Tensor, ...] | None] = []
+        kept = 0
         for ch in plan.chunks:
             r = _chunk_forward(Qx[ch.rows], lanes)
             fp = fx[ch.rows]  # [T_c, L_c, D+1]
@@ -97,16 +102,23 @@ class CompositeRows(torch.autograd.Function):
                 ti, tw = _topk_chunk(r["w"], ch.rows, row_ids, K)
                 tk_i[pix] = ti.reshape(-1, K)
                 tk_w[pix] = tw.reshape(-1, K)
-            saved.append((r["a"], r["T_excl"], r["w"], r["g_araw"]))
+            # keep the bucket's intermediates for the backward while they fit the budget, else
+            # recompute them there (bounded memory for big frames)
+            n = r["w"].numel()
+            if kept + n <= plan.save_budget:
+                saved.append((r["a"], r["T_excl"], r["w"]))
+                kept += n
+            else:
+                saved.append(None)
         ctx.plan = plan
         ctx.saved_chunks = saved
-        ctx.save_for_backward(fx)
+        ctx.save_for_backward(fx, Qx)
         ctx.mark_non_differentiable(tk_i, tk_w)
         return out[:n_pix, :D], out[:n_pix, D], tk_i[:n_pix], tk_w[:n_pix]
 
     @staticmethod
     def backward(ctx, g_feat: Tensor, g_alpha: Tensor, _gi, _gw):  # type: ignore[override]
-        (fx,) = ctx.saved_tensors
+        fx, Qx = ctx.saved_tensors
         plan: TilePlan = ctx.plan
         dt, dev = fx.dtype, fx.device
         M1, D1 = fx.shape
@@ -119,7 +131,12 @@ class CompositeRows(torch.autograd.Function):
         lanes_t = plan.lanes.to(dt).T.contiguous()
         dQ = torch.zeros(M1, 6, dtype=dt, device=dev)
         df = torch.zeros(M1, D1, dtype=dt, device=dev)
-        for ch, (a, T_excl, w, g_araw) in zip(plan.chunks, ctx.saved_chunks, strict=True):
+        lanes = plan.lanes.to(dt)
+        for ch, sv in zip(plan.chunks, ctx.saved_chunks, strict=True):
+            if sv is None:
+                r = _chunk_forward(Qx[ch.rows], lanes)
+                sv = (r["a"], r["T_excl"], r["w"])
+            a, T_excl, w = sv
             g_t = g[ch.pix].transpose(1, 2)  # [T_c, D1, P]
             fp = fx[ch.rows]  # [T_c, L_c, D1]
             s = fp @ g_t  # [T_c, L_c, P]: dL/d(pixel) . f_i
@@ -128,5 +145,8 @@ class CompositeRows(torch.autograd.Function):
             cv = torch.cumsum(w * s, 1)
             S = cv[:, -1:, :] - cv
             da = T_excl * s - S / (1.0 - a)
-            dQ[ch.rows] = (da * g_araw) @ lanes_t
+            # d alpha / d(log o - sigma) = alpha where alpha was blended and not clamped at 0.999
+            # (as gsplat); zero where skipped or stopped (a == 0) or clamped
+            dn = da.mul_(a).masked_fill_(a >= ALPHA_MAX, 0.0)
+            dQ[ch.rows] = dn @ lanes_t
         return dQ[:-1], df[:-1, : D1 - 1], None, None, None

@@ -69,9 +69,10 @@ def rasterize_torch(
     means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor, colors: Tensor,
     viewmats: Tensor, Ks: Tensor, width: int, height: int, sh_degree: int | None,
     backgrounds: Tensor | None, top_k: int, render_depth: bool, near_plane: float, far_plane: float,
-    eps2d: float, tile_size: int = 8, max_pairs: int = 1 << 20,
+    eps2d: float, tile_size: int = 4, max_pairs: int = 1 << 20, save_budget: int = 1 << 24,
 ) -> RenderOutput:  # fmt: skip
-    """See `fastflowgs.render.rasterize`. `tile_size` (divides 16) and `max_pairs` tune speed/memory only."""
+    """See `fastflowgs.render.rasterize`. `tile_size` (divides 16), `max_pairs` (pairs per vectorised
+    block) and `save_budget` (pairs whose intermediates the backward keeps) tune speed/memory only."""
     C, N = viewmats.shape[0], means.shape[0]
     H, W = height, width
     proj = project_gaussians(means, covariance_3d(quats, scales), viewmats, Ks, W, H, eps2d, near_plane, far_plane)
@@ -80,7 +81,16 @@ def rasterize_torch(
     feats = torch.cat([col, proj.depths[..., None]], dim=-1) if render_depth else col
     opac_cn = opacities[None].expand(C, N)
     plan = build_plan(
-        proj.means2d, proj.covars2d, opac_cn, proj.depths, proj.radii, W, H, tile_size=tile_size, max_pairs=max_pairs
+        proj.means2d,
+        proj.covars2d,
+        opac_cn,
+        proj.depths,
+        proj.radii,
+        W,
+        H,
+        tile_size=tile_size,
+        max_pairs=max_pairs,
+        save_budget=save_budget,
     )
     # rows only exist for o >= 1/255 (see tiles.build_plan), so the log is finite where it is used
     logo = torch.log(opacities.clamp_min(1e-30))[None].expand(C, N).reshape(C * N)

@@ -51,6 +51,7 @@ class TilePlan:
     row_tile: Tensor  # [M] int64 global tile id c*TY*TX + ty*TX + tx
     tile_center: Tensor  # [M, 2] float pixel coordinates of the row's tile centre
     lanes: Tensor  # [6, P] float rows (1, lx, ly, lx^2, lx*ly, ly^2) of lane offsets from the tile centre
+    save_budget: int = 1 << 24  # (row x pixel) pairs whose intermediates the backward may keep
     chunks: list[Chunk] = field(default_factory=list)
 
     @property
@@ -92,10 +93,13 @@ def build_plan(
     height: int,
     tile_size: int = 8,
     max_pairs: int = 1 << 20,
+    save_budget: int = 1 << 24,
 ) -> TilePlan:
     """Bin visible Gaussians to small tiles, sort rows by (tile, depth, index) and cut chunks.
 
-    Chunks hold whole tiles and at most `max_pairs` (row x pixel) pairs unless a single tile is larger.
+    Chunks hold whole tiles and at most `max_pairs` padded (row x pixel) pairs unless a single tile is
+    larger; the backward keeps at most `save_budget` pairs of forward intermediates and recomputes
+    the rest, so memory stays bounded for any frame.
     """
     if GSPLAT_TILE % tile_size:
         raise ValueError(f"tile_size must divide {GSPLAT_TILE}, got {tile_size}")
@@ -141,39 +145,44 @@ def build_plan(
         rank = torch.empty_like(order)
         rank[order] = torch.arange(order.numel(), device=dev)
 
-        gid = torch.repeat_interleave(torch.arange(C * N, device=dev), cnt)
-        starts = torch.cumsum(cnt, 0) - cnt
-        k = torch.arange(gid.numel(), device=dev) - starts[gid]
-        nxg = nx[gid]
-        tx = tx0[gid] + k % nxg.clamp_min(1)
-        ty = ty0[gid] + torch.div(k, nxg.clamp_min(1), rounding_mode="floor")
-        # Drop bbox tiles that miss the ellipse: a tile of half-size h can only meet
-        # {d: d^T S^-1 d <= q} if its centre offset c has c^T S^-1 c <= (sqrt(q) + h sqrt(2 lmax(S^-1)))^2
-        # (the tile lies in a disc of radius h sqrt(2), which S^-1/2 shrinks by at most sqrt(lmax)).
-        h = 0.5 * ts
-        cxo = tx.to(fdt) * ts + h - m[gid, 0]
-        cyo = ty.to(fdt) * ts + h - m[gid, 1]
+        # Per-Gaussian values the candidate rows need, gathered with one index_select per dtype.
         det = (cov[:, 0] * cov[:, 2] - cov[:, 1] * cov[:, 1]).clamp_min(1e-30)
         ia, ib, ic = cov[:, 2] / det, -cov[:, 1] / det, cov[:, 0] / det  # conic
         hb = 0.5 * (ia + ic)
         lmax = hb + torch.sqrt((hb * hb - (ia * ic - ib * ib)).clamp_min(0))
+        h = 0.5 * ts
         reach = (torch.sqrt(qs) + h * math.sqrt(2.0) * torch.sqrt(lmax)) * (1 + 1e-6) + 1e-3
-        dist = ia[gid] * cxo * cxo + 2 * ib[gid] * cxo * cyo + ic[gid] * cyo * cyo
-        hit = dist <= reach[gid] * reach[gid]
-        gid, tx, ty = gid[hit], tx[hit], ty[hit]
+        fvals = torch.stack([m[:, 0] - h, m[:, 1] - h, ia, 2 * ib, ic, reach * reach], -1)  # [CN, 6]
+        ivals = torch.stack([tx0, ty0, nx.clamp_min(1), rank], -1)  # [CN, 4]
+
+        gid = torch.repeat_interleave(torch.arange(C * N, device=dev), cnt)
+        starts = torch.cumsum(cnt, 0) - cnt
+        gi = ivals.index_select(0, gid)
+        gf = fvals.index_select(0, gid)
+        k = torch.arange(gid.numel(), device=dev) - starts.index_select(0, gid)
+        kx = torch.div(k, gi[:, 2], rounding_mode="floor")
+        tx = gi[:, 0] + (k - kx * gi[:, 2])
+        ty = gi[:, 1] + kx
+        # Drop bbox tiles that miss the ellipse: a tile of half-size h can only meet
+        # {d: d^T S^-1 d <= q} if its centre offset c has c^T S^-1 c <= (sqrt(q) + h sqrt(2 lmax(S^-1)))^2
+        # (the tile lies in a disc of radius h sqrt(2), which S^-1/2 shrinks by at most sqrt(lmax)).
+        cxo = tx.to(fdt) * ts - gf[:, 0]
+        cyo = ty.to(fdt) * ts - gf[:, 1]
+        hit = (gf[:, 2] * cxo + gf[:, 3] * cyo) * cxo + gf[:, 4] * cyo * cyo <= gf[:, 5]
         cam = torch.div(gid, N, rounding_mode="floor")
-        tile = (cam * TY + ty) * TX + tx
-        key = tile * (C * N) + rank[gid]
-        srt = torch.sort(key).indices
-        row_gauss = gid[srt]
-        row_tile = tile[srt]
-        txs, tys = tx[srt], ty[srt]
+        # one sort of the packed key (tile, depth rank) by value; everything else is decoded from it
+        key = (((cam * TY + ty) * TX + tx) * (C * N) + gi[:, 3])[hit]
+        key = torch.sort(key).values
+        row_tile = torch.div(key, C * N, rounding_mode="floor")
+        row_gauss = order[key - row_tile * (C * N)]
+        txs = row_tile % TX
+        tys = torch.div(row_tile, TX, rounding_mode="floor") % TY
         center = torch.stack([txs.to(fdt) * ts + 0.5 * ts, tys.to(fdt) * ts + 0.5 * ts], dim=-1)
 
     plan = TilePlan(
         C=C, H=height, W=width, tile_size=ts, tiles_x=TX, tiles_y=TY,
         row_gauss=row_gauss, row_tile=row_tile, tile_center=center,
-        lanes=lane_basis(ts, fdt, dev),
+        lanes=lane_basis(ts, fdt, dev), save_budget=save_budget,
     )  # fmt: skip
     plan.chunks = _make_chunks(plan, max_pairs)
     return plan

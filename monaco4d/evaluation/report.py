@@ -1,7 +1,8 @@
 """Evaluation outputs: JSON, CSV, a Markdown table shaped like the paper's Table 2, and PNG plots.
 
 Everything is first written into a temporary directory inside ``out_dir`` and then moved into
-place file by file with ``os.replace``, so a reader never sees a half-written file.
+place file by file with ``os.replace`` (the summary last), so a reader never sees a half-written
+file.
 """
 
 from __future__ import annotations
@@ -84,13 +85,14 @@ def _safe_name(s: str) -> str:
 
 def plot_sequence(path: Path, sid: str, seq: dict) -> None:
     """Per-frame PSNR and M-PSNR of every test view of one sequence (the temporal drift picture)."""
-    import matplotlib
-
-    matplotlib.use("Agg", force=True)
-    import matplotlib.pyplot as plt
+    # The Agg canvas directly (no pyplot): no global backend switch in the caller's process.
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
     from matplotlib.ticker import MaxNLocator
 
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharex=True)
+    fig = Figure(figsize=(11, 4))
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, 2, sharex=True)
     for vid, view in seq["views"].items():
         frames = [f["frame"] for f in view["per_frame"]]
         axes[0].plot(frames, [f["psnr"] for f in view["per_frame"]], marker=".", label=vid)
@@ -104,7 +106,20 @@ def plot_sequence(path: Path, sid: str, seq: dict) -> None:
     axes[0].legend(fontsize="small")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
-    plt.close(fig)
+
+
+def warm_up_plotting() -> None:
+    """Import matplotlib in a background thread (about a second on a busy machine) while scoring runs."""
+    import threading
+
+    def work() -> None:
+        try:
+            import matplotlib.backends.backend_agg  # noqa: F401
+            import matplotlib.figure  # noqa: F401
+        except Exception:  # the real import in plot_sequence reports any problem
+            pass
+
+    threading.Thread(target=work, name="monaco4d-warm-matplotlib", daemon=True).start()
 
 
 def write_reports(out_dir: Path, summary: dict, details: dict) -> list[Path]:

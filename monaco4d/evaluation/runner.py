@@ -318,6 +318,10 @@ def evaluate(submission_dir: Path, gt_root: Path, out_dir: Path | None = None, s
         lpips_weights = str(lpips_weights)
     kwargs = {"vmaf": vmaf, "ffmpeg": ffmpeg, "ssim": ssim, "vmaf_threads": vmaf_threads,
               "lpips_weights": lpips_weights}
+    if out_dir is not None:
+        from monaco4d.evaluation.report import warm_up_plotting
+
+        warm_up_plotting()
     plans = check.views
     total = sum(len(p.frames) for p in plans)
     results: list = [None] * len(plans)

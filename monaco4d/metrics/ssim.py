@@ -35,7 +35,9 @@ def _blur(x: np.ndarray, k: np.ndarray) -> np.ndarray:
 def _float32(img) -> np.ndarray:
     a = _as_numpy(img)
     if a.dtype in _INT_MAX:
-        return np.divide(a, np.float32(_INT_MAX[a.dtype]), dtype=np.float32)
+        x = a.astype(np.float32)
+        x /= np.float32(_INT_MAX[a.dtype])
+        return x
     return np.ascontiguousarray(to_float_rgb(a), dtype=np.float32)
 
 
@@ -51,23 +53,34 @@ def ssim(pred, gt) -> float:
         raise ValueError(f"ssim: images must be at least {SSIM_WINDOW}x{SSIM_WINDOW}, got {W}x{H}")
     k = _kernel()
     c1, c2 = np.float32(SSIM_K1**2), np.float32(SSIM_K2**2)
-    mx, my = _blur(x, k), _blur(y, k)
+    pad = (SSIM_WINDOW - 1) // 2
+    inner = (slice(pad, H - pad), slice(pad, W - pad))  # where the window fits: the only pixels averaged
+
+    def stat(z: np.ndarray) -> np.ndarray:
+        return _blur(z, k)[inner]
+
+    # In-place arithmetic on the inner region only: this part costs as much as the five filters.
+    mx, my = stat(x), stat(y)
+    vsum = stat(x * x)
+    vsum += stat(y * y)
+    cxy = stat(x * y)
     mxy = mx * my
-    mx *= mx  # mx, my now hold the squared means
+    cxy -= mxy  # sigma_xy
+    mx *= mx
     my *= my
-    vsum = _blur(x * x, k)
-    vsum += _blur(y * y, k)
     vsum -= mx
     vsum -= my  # sigma_x^2 + sigma_y^2
-    cxy = _blur(x * y, k)
-    cxy -= mxy
-    num = (2 * mxy + c1) * (2 * cxy + c2)
-    den = (mx + my + c1) * (vsum + c2)
-    s = num / den
-    if s.ndim == 2:
-        s = s[..., None]
-    pad = (SSIM_WINDOW - 1) // 2
-    crop = s[pad:H - pad, pad:W - pad]
+    mxy *= 2
+    mxy += c1  # 2 mu_x mu_y + C1
+    cxy *= 2
+    cxy += c2  # 2 sigma_xy + C2
+    mxy *= cxy  # numerator
+    mx += my
+    mx += c1  # mu_x^2 + mu_y^2 + C1
+    vsum += c2
+    mx *= vsum  # denominator
+    mxy /= mx
+    crop = mxy if mxy.ndim == 3 else mxy[..., None]
     if C <= 4:
         import cv2
 

@@ -436,6 +436,9 @@ def install_shard(archive: Path, shard: Shard, state: _State) -> dict[str, list[
     staging = state.staging / f"worker-{threading.get_ident()}"
     ok = False
     try:
+        # created here, not by safe_extract: its rollback would remove the shared parent that
+        # other workers are using at the same moment
+        staging.mkdir(parents=True, exist_ok=True)
         digests: dict[str, str] = {}
         written = safe_extract(archive, staging, _extract_limits(shard), digests=digests)
         rels = {p.relative_to(staging).as_posix(): p for p in written}

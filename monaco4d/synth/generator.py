@@ -155,6 +155,8 @@ def generate(out: Path, preset: str = "tiny", section: str = "main-straight", ca
         raise Monaco4DError(f"--cars: at most {MAX_CARS} cars, got {n_cars}")
     n_frames = _positive_int("--frames", p.frames if frames is None else frames)
     seed = _positive_int("--seed", seed, minimum=0)
+    if seed >= 2**32:
+        raise Monaco4DError(f"--seed: must be below 2**32, got {seed}")
     stride = _positive_int("--stride", stride)
     workers = _positive_int("--workers", workers)
     W = _positive_int("--width", p.width if width is None else width)

@@ -193,11 +193,11 @@ class Renderer:
         if mat == tx.KERB:
             return tx.kerb(uv)
         if mat == tx.BARRIER:
-            return tx.barrier(uv, var + w.seed * 7919)
+            return tx.barrier(uv, var.astype(np.int64) + (w.seed * 7919) % 2**31)
         if mat == tx.BUILDING:
             return tx.building(uv, var)
         if mat == tx.GRANDSTAND:
-            return tx.grandstand(uv, var + w.seed)
+            return tx.grandstand(uv, var.astype(np.int64) + w.seed)
         if mat == tx.PAVEMENT:
             return tx.pavement(uv)
         if mat == tx.WATER:

@@ -56,6 +56,17 @@ def test_gradcheck_with_tiny_tiles_and_many_chunks():
     assert torch.autograd.gradcheck(f, params, eps=1e-6, atol=1e-6, rtol=1e-4, fast_mode=True)
 
 
+def test_recomputed_backward_equals_saved_backward():
+    params, cams, wts = _small_scene(4)
+    grads = []
+    for budget in (1 << 24, 0):  # keep every bucket's intermediates / recompute all of them
+        leaves = tuple(p.clone().requires_grad_() for p in params)
+        _loss(leaves, cams, wts, max_pairs=64, save_budget=budget).backward()
+        grads.append([t.grad for t in leaves])
+    for a, b in zip(*grads, strict=True):
+        assert torch.equal(a, b)
+
+
 def test_gradients_match_brute_force_autograd():
     scene = random_scene(60, 4, C=2, sh=2)
     leaves = [t.clone().requires_grad_() for t in scene[:5]]

@@ -183,3 +183,15 @@ def test_cli_gt_errors_are_one_line(submission, tmp_path, capsys):
     assert rc == 1
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and "nowhere" in err
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_broken_gt_file_is_a_one_line_error(gt, submission, tmp_path, workers):
+    from monaco4d.errors import Monaco4DError
+
+    gt2 = shutil.copytree(gt, tmp_path / "gt")
+    (gt2 / SEQ / "mask" / "ts_test_a" / "000002.png").write_bytes(b"broken")
+    with pytest.raises(Monaco4DError, match="000002.png: not a PNG") as err:
+        evaluate(submission, gt2, vmaf=False, workers=workers, out_dir=tmp_path / "out")
+    assert not isinstance(err.value, InvalidSubmission)
+    assert not (tmp_path / "out").exists()

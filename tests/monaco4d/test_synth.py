@@ -16,7 +16,8 @@ from monaco4d.errors import Monaco4DError
 from monaco4d.schema import FLOW_HIT, FLOW_VISIBLE_NEXT, MASK_SKY
 from monaco4d.synth import generate
 
-SMALL = dict(width=64, height=36, frames=3, trackside=4, modalities=("trackside", "hemisphere"), progress=False)
+SMALL = dict(width=64, height=36, frames=3, trackside=4, hemisphere=4, modalities=("trackside", "hemisphere"),
+             progress=False)
 
 
 def _png_bytes(root: Path) -> dict[str, bytes]:
@@ -191,6 +192,8 @@ def test_fps_and_stride(tmp_path):
     (dict(cars=0), "--cars: must be an integer >= 1"),
     (dict(fps=0.0), "--fps: must be a positive number"),
     (dict(stride=0), "--stride: must be an integer >= 1"),
+    (dict(seed=-1), "--seed: must be an integer >= 0"),
+    (dict(workers=0), "--workers: must be an integer >= 1"),
 ])
 def test_bad_input_raises(tmp_path, kwargs, message):
     with pytest.raises(Monaco4DError, match=message.replace("-", r"\-")):
@@ -295,7 +298,7 @@ def test_deep_check_flags_corrupted_flow(tiny_root, seq, tmp_path):
         p = bad / seq.id / "flow3d" / best.id / f"{t:06d}.exr"
         f = io.read_exr(p, ("X", "Y", "Z"))
         io.write_exr(p, f * 1.3, ("X", "Y", "Z"))
-    problems = check_dataset(bad, cameras=[c.id for c in seq.cameras(modality="trackside")])
+    problems = check_dataset(bad, cameras=[best.id, seq.cameras(split="init")[0].id])
     assert problems and all(": " in line for line in problems)
     assert all(f"/{best.id}" in line for line in problems)
 
