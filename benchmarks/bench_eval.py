@@ -43,13 +43,29 @@ def make_submission(gt: Path, out: Path, seed: int = 0) -> Path:
     return out
 
 
-def best(fn, repeat: int) -> float:
+def _cpu() -> float:
+    import resource
+
+    total = 0.0
+    for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN):  # children: ffmpeg, worker processes
+        r = resource.getrusage(who)
+        total += r.ru_utime + r.ru_stime
+    return total
+
+
+CPU: dict[str, float] = {}
+
+
+def best(fn, repeat: int, name: str = "") -> float:
+    """Best wall time of ``repeat`` runs; the CPU seconds (process + children) of that run go to CPU[name]."""
     times = []
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        c0, t0 = _cpu(), time.perf_counter()
         fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
+        times.append((time.perf_counter() - t0, _cpu() - c0))
+    wall, cpu = min(times)
+    CPU[name] = cpu
+    return wall
 
 
 def main() -> None:
@@ -93,13 +109,14 @@ def main() -> None:
             for p in plans:
                 vmaf_view(p.renders, p.gt_rgb)
 
-        t_decode = best(decode_all, args.repeat)
-        t_vmaf = best(vmaf_all, args.repeat)
+        t_decode = best(decode_all, args.repeat, "decode")
+        t_vmaf = best(vmaf_all, args.repeat, "vmaf")
         floor = t_decode + t_vmaf
         out = work / "out"
-        t1 = best(lambda: evaluate(sub, gt, out_dir=out, workers=1), args.repeat)
-        t2 = best(lambda: evaluate(sub, gt, out_dir=out, workers=2), args.repeat)
-        t1_nossim = best(lambda: evaluate(sub, gt, out_dir=out, workers=1, ssim=False), args.repeat)
+        t1 = best(lambda: evaluate(sub, gt, out_dir=out, workers=1), args.repeat, "eval1")
+        t2 = best(lambda: evaluate(sub, gt, out_dir=out, workers=2), args.repeat, "eval2")
+        t1_nossim = best(lambda: evaluate(sub, gt, out_dir=out, workers=1, ssim=False), args.repeat, "eval1n")
+        cpu_floor = CPU["decode"] + CPU["vmaf"]
         print(f"data: {gt} ({len(plans)} test views, {frames} frames of {w}x{h}; "
               f"{frames * (3 if plans[0].gt_mask else 2)} PNGs decoded)")
         print(f"floor: decode {t_decode:.3f} s + libvmaf {t_vmaf:.3f} s = {floor:.3f} s")
@@ -107,6 +124,12 @@ def main() -> None:
         print(f"eval, 1 worker, no SSIM:  {t1_nossim:.3f} s  ratio to floor {t1_nossim / floor:.2f}x")
         print(f"eval, 2 workers:          {t2:.3f} s  ratio to floor {t2 / floor:.2f}x  "
               f"speed-up 1->2 workers {t1 / t2:.2f}x")
+        print(f"CPU seconds (process + children; insensitive to other load): floor {cpu_floor:.3f}, "
+              f"eval 1 worker {CPU['eval1']:.3f} ({CPU['eval1'] / cpu_floor:.2f}x), no SSIM {CPU['eval1n']:.3f} "
+              f"({CPU['eval1n'] / cpu_floor:.2f}x), 2 workers {CPU['eval2']:.3f} ({CPU['eval2'] / cpu_floor:.2f}x)")
+        import os
+
+        print(f"load average during the run: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     finally:
         shutil.rmtree(work, ignore_errors=True)
 

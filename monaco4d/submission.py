@@ -17,6 +17,7 @@ method code uses to write a valid submission.
 
 from __future__ import annotations
 
+import json
 import math
 import re
 import struct
@@ -261,6 +262,16 @@ def _listdir(d: Path) -> list[Path]:
     return sorted(d.iterdir(), key=lambda p: p.name)
 
 
+def _raw_sequence_ids(json_path: Path) -> set[str]:
+    """Sequence ids listed in a submission.json that failed validation (so its other problems still show)."""
+    try:
+        obj = json.loads(Path(json_path).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return set()
+    seqs = obj.get("sequences") if isinstance(obj, dict) else None
+    return {str(k) for k in seqs} if isinstance(seqs, dict) else set()
+
+
 def check_submission(submission_dir: Path, gt_root: Path, sequences: Iterable[str] | None = None,
                      stride: int = 1, check_crc: bool = True) -> SubmissionCheck:
     """Validate a submission against a GT root and plan its evaluation (see :func:`validate_submission`).
@@ -299,7 +310,7 @@ def check_submission(submission_dir: Path, gt_root: Path, sequences: Iterable[st
                 problems.append(f"{json_path}: sequences.{sid}: unknown sequence (GT sequences: {', '.join(gt_ids)})")
 
     if sequences is None:
-        listed = set(meta.sequences) if meta is not None else set()
+        listed = set(meta.sequences) if meta is not None else _raw_sequence_ids(json_path)
         selected = [s for s in gt_ids if s in present or s in listed]
         if not selected and not problems:
             problems.append(f"{sub}: no sequences submitted (expected directories named after GT sequences: "

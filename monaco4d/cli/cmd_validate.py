@@ -18,9 +18,8 @@ def run(args: argparse.Namespace) -> int:
     import sys
     from pathlib import Path
 
-    from monaco4d.validate import validate_dataset
-
     from monaco4d.errors import FormatError
+    from monaco4d.validate import validate_dataset
 
     root = Path(args.root)
     if not root.is_dir():

@@ -104,7 +104,8 @@ def plot_sequence(path: Path, sid: str, seq: dict) -> None:
         ax.grid(True, alpha=0.3)
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     axes[0].legend(fontsize="small")
-    fig.tight_layout()
+    # fixed margins: tight_layout would double the time of this function
+    fig.subplots_adjust(left=0.06, right=0.98, bottom=0.13, top=0.91, wspace=0.18)
     fig.savefig(path, dpi=100)
 
 

@@ -102,6 +102,7 @@ def score_view(plan: ViewPlan, vmaf: bool = True, ffmpeg: str | None = None, ssi
         if run is not None:
             res = run.result()
             acc.set_vmaf(res.per_frame, res.mean)
+            acc.libvmaf_version = res.libvmaf_version
     finally:
         if run is not None:
             run.close()
@@ -278,6 +279,7 @@ def build_results(sequences: list[str], views: list, meta, stride: int, vmaf: bo
         "method": meta.method,
         "hardware": meta.hardware,
         "protocol": {"stride": stride, "vmaf": vmaf, "vmaf_model": VMAF_MODEL if vmaf else None,
+                     "libvmaf_version": next((v.libvmaf_version for v in views if v.libvmaf_version), None),
                      "psnr_cap_db": 100.0, "time_source": "self-reported time_per_frame_s"},
         "sequences": seq_details,
         "mean": summary["mean"],

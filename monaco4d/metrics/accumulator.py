@@ -45,6 +45,7 @@ class ViewAccumulator:
     view: str
     frames: list[FrameScores] = field(default_factory=list)
     vmaf: float | None = None  # the view's mean libvmaf score, set with set_vmaf()
+    libvmaf_version: str | None = None
 
     def update(self, frame: int, pred, gt, mask=None, with_ssim: bool = True) -> FrameScores:
         """Score one image: pred, gt ``[H, W, 3]``; mask uint16 ``[H, W]`` or None (no M-PSNR)."""

@@ -59,7 +59,7 @@ def ssim(pred, gt) -> float:
     def stat(z: np.ndarray) -> np.ndarray:
         return _blur(z, k)[inner]
 
-    # In-place arithmetic on the inner region only: this part costs as much as the five filters.
+    # In-place arithmetic on the inner region only: this part costs about as much as the filters.
     mx, my = stat(x), stat(y)
     vsum = stat(x * x)
     vsum += stat(y * y)

@@ -79,6 +79,7 @@ class VmafResult:
 
     per_frame: list[float]
     mean: float
+    libvmaf_version: str | None = None  # from the log, so local and server runs can be compared
 
     @property
     def frames(self) -> int:
@@ -175,7 +176,9 @@ class VmafRun:
                 raise Monaco4DError(f"libvmaf scored {len(scores)} frames, expected {self.frames}")
             if not all(math.isfinite(s) for s in scores):
                 raise Monaco4DError("libvmaf returned a non-finite score")
-            return VmafResult(per_frame=scores, mean=float(np.mean(np.asarray(scores, dtype=np.float64))))
+            version = log.get("version") if isinstance(log, dict) else None
+            return VmafResult(per_frame=scores, mean=math.fsum(scores) / len(scores),
+                              libvmaf_version=str(version) if version is not None else None)
         finally:
             self.close()
 

@@ -86,11 +86,11 @@ def shade(il: Illumination, albedo: np.ndarray, normal: np.ndarray, view: np.nda
         0.5 * (np.asarray(il.sky_zenith) + np.asarray(il.sky_horizon)))
     diffuse = albedo * (np.asarray(il.sun) * ndl[:, None] + sky_amb + lamp_light)
     h = ld + view
-    h /= np.maximum(np.linalg.norm(h, axis=1, keepdims=True), 1e-12)
-    spec = gloss[:, 0] * np.clip(np.sum(normal * h, axis=1), 0.0, 1.0) ** gloss[:, 1] * sun_vis
+    h /= np.maximum(np.sqrt(_dot(h, h))[:, None], 1e-12)
+    spec = gloss[:, 0] * np.clip(_dot(normal, h), 0.0, 1.0) ** gloss[:, 1] * sun_vis
     specular = np.asarray(il.sun) * spec[:, None]
     # Fresnel-weighted mirror reflection of the sky (Schlick)
-    cos_v = np.clip(np.sum(normal * view, axis=1), 0.0, 1.0)
+    cos_v = np.clip(_dot(normal, view), 0.0, 1.0)
     refl_dir = 2 * cos_v[:, None] * normal - view
     fres = (gloss[:, 2] + wet) + (1 - gloss[:, 2] - wet) * (1 - cos_v) ** 5 * ((gloss[:, 2] + wet) > 0)
     reflection = sky(il, refl_dir) * fres[:, None] * il.ambient
@@ -106,8 +106,8 @@ def lamp_irradiance(points: np.ndarray, normal: np.ndarray, lamps: np.ndarray, p
     best_val = np.zeros(n)
     for k in range(len(lamps)):
         d = lamps[k] - points
-        r2 = np.maximum(np.sum(d * d, axis=1), 0.25)
-        cos = np.clip(np.sum(d * normal, axis=1) / np.sqrt(r2), 0.0, None)
+        r2 = np.maximum(_dot(d, d), 0.25)
+        cos = np.clip(_dot(d, normal) / np.sqrt(r2), 0.0, None)
         e = power[k] * cos / r2
         total += e
         better = e > best_val
@@ -144,3 +144,8 @@ def rain_streaks(image: np.ndarray, density: float, rng: np.random.Generator) ->
         ys = np.clip((y0 + length * step).astype(int), 0, H - 1)
         out[ys, xs] = out[ys, xs] * 0.7 + 0.3 * 200.0
     return np.clip(out + 0.5, 0, 255).astype(np.uint8)
+
+
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise dot product of ``[N, 3]`` arrays -> ``[N]``."""
+    return np.einsum("ij,ij->i", a, b)

@@ -174,13 +174,13 @@ class Renderer:
             f = self.dyn_faces[hits.prim[dy]]
             tri = inst.verts[f]                                   # [n, 3, 3]
             nrm = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-            normal[dy] = nrm / np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-20)
+            normal[dy] = nrm / np.maximum(np.sqrt(_dot(nrm, nrm))[:, None], 1e-20)
             if inst.verts_next is not None:
                 flow[dy] = np.einsum("nkc,nk->nc", inst.verts_next[f] - tri, hits.bary[dy])
             car = hits.prim[dy] // self.world.faces_per_car
             mask[dy] = np.array([c.instance_id for c in self.world.cars], dtype=np.uint16)[car]
         hit = hits.kind != MISS
-        flip = np.sum(normal * dirs, axis=1) > 0
+        flip = _dot(normal, dirs) > 0
         normal[flip & hit] *= -1.0
         return {"point": point, "normal": normal, "flow": flow, "mask": mask}
 
@@ -255,7 +255,7 @@ class Renderer:
         """Linear radiance ``[N, 3]`` of rays with their hits and surface attributes."""
         il = self.il
         n = len(dirs)
-        unit = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
+        unit = dirs / np.sqrt(_dot(dirs, dirs))[:, None]
         rad = np.zeros((n, 3))
         miss = hits.kind == MISS
         rad[miss] = lighting.sky(il, unit[miss])
@@ -281,7 +281,7 @@ class Renderer:
                 has = best >= 0
                 idx = np.flatnonzero(has)
                 to = lamps[near][best[idx]] - Po[idx]
-                dist = np.linalg.norm(to, axis=1)
+                dist = np.sqrt(_dot(to, to))
                 occ = self.occluded(inst, Po[idx], to / dist[:, None], dist - 0.3)
                 irr[idx[occ]] *= 0.15  # the strongest lamp is blocked; the others still contribute
                 lamp_light = irr[:, None] * np.array([1.0, 0.85, 0.6])
@@ -291,7 +291,7 @@ class Renderer:
         emissive = mats == tx.LAMP
         col[emissive] = np.array([6.0, 5.4, 4.2]) * (1.0 if (il.lamps > 0 or self.il.tunnel_lamps > 0) else 0.2)
         rad[sel] = col
-        rad = lighting.apply_fog(il, rad, np.where(miss, np.inf, hits.dist * np.linalg.norm(dirs, axis=1)))
+        rad = lighting.apply_fog(il, rad, np.where(miss, np.inf, hits.dist * np.sqrt(_dot(dirs, dirs))))
         return rad
 
     # -------------------------------------------------------------------- views
@@ -345,11 +345,17 @@ def _through_spheres(origins: np.ndarray, dirs: np.ndarray, spheres: np.ndarray)
     """Whether each ray ``[N, 3]`` (origin, direction) passes through any sphere ``[C, 4]`` ahead of
     its origin (a conservative pre-test before casting against the cars)."""
     out = np.zeros(len(origins), dtype=bool)
-    dd = np.sum(dirs * dirs, axis=1)
+    dd = _dot(dirs, dirs)
     for cx, cy, cz, r in spheres:
         oc = np.array([cx, cy, cz]) - origins
-        tc = np.sum(oc * dirs, axis=1) / dd
-        closest = np.sum(oc * oc, axis=1) - tc * tc * dd
-        inside = np.sum(oc * oc, axis=1) <= r * r
+        tc = _dot(oc, dirs) / dd
+        oo = _dot(oc, oc)
+        closest = oo - tc * tc * dd
+        inside = oo <= r * r
         out |= (closest <= r * r) & ((tc > 0) | inside)
     return out
+
+
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise dot product of ``[N, 3]`` arrays -> ``[N]``."""
+    return np.einsum("ij,ij->i", a, b)

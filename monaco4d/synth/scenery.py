@@ -136,6 +136,7 @@ def build_scenery(track: Track, seed: int) -> StaticScene:
 
     lamps: list[np.ndarray] = []
     tunnel_lamp: list[bool] = []
+    centre2d = track.xyz[::8, :2]  # every 2 m
     # buildings / grandstands on the land side(s)
     for side in (-1.0, 1.0):
         if track.spec.sea_side == side:
@@ -162,6 +163,18 @@ def build_scenery(track: Track, seed: int) -> StaticScene:
                 for k, lat in ((0, setback), (1, setback), (1, setback + depth), (0, setback + depth)):
                     c = p[k] + side * lat * left[k]
                     q.append([c[0], c[1], z0])
+                # the block (a straight quad between two cross-sections) must keep clear of every
+                # part of the road: in tight bends and between the legs of a hairpin it would reach
+                # across the track, so that plot stays open
+                quad = np.array(q)[:, :2]
+                a, bb = np.meshgrid(np.linspace(0, 1, 7), np.linspace(0, 1, 4))
+                a, bb = a.ravel()[:, None], bb.ravel()[:, None]
+                foot = (quad[0] * (1 - a) * (1 - bb) + quad[1] * a * (1 - bb) + quad[2] * a * bb
+                        + quad[3] * (1 - a) * bb)
+                if _min_distance(foot, centre2d) < hw + 5.0:
+                    pos += length + gap
+                    idx += 1
+                    continue
                 corners = np.array(q + [[height + 0.5, 0, 0]])
                 if side < 0:  # keep counter-clockwise order
                     corners[:4] = corners[[1, 0, 3, 2]]
@@ -242,3 +255,9 @@ def _grandstand(b: _Builder, track: Track, s0: float, s1: float, lat0: float, si
     lb = lat0 + side * 8.0
     b.strip(_edge(track, s, lb, 0.0), _edge(track, s, lb, 8.0), np.stack([s, np.zeros_like(s)], 1),
             np.stack([s, np.full_like(s, 8.0)], 1), tx.BUILDING, var)
+
+
+def _min_distance(points: np.ndarray, polyline: np.ndarray) -> float:
+    """Smallest distance between points ``[N, 2]`` and the samples of a polyline ``[M, 2]``."""
+    d = points[:, None, :] - polyline[None, :, :]
+    return float(np.sqrt(np.min(np.einsum("nmk,nmk->nm", d, d))))

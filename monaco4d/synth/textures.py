@@ -83,7 +83,7 @@ def _rgb(c, n: int) -> np.ndarray:
 def asphalt(uv: np.ndarray, half_width: float, seed: int) -> np.ndarray:
     """uv ``[N, 2]`` = (arc length s, signed lateral offset) in metres."""
     s, lat = uv[:, 0], uv[:, 1]
-    g = 0.055 + 0.05 * fbm(s * 1.3, lat * 1.3, 3, seed) + 0.03 * value_noise(s * 9.0, lat * 9.0, seed + 5)
+    g = 0.055 + 0.05 * fbm(s * 1.3, lat * 1.3, 2, seed) + 0.03 * value_noise(s * 9.0, lat * 9.0, seed + 5)
     col = np.stack([g, g, g * 1.05], axis=1)
     # racing-line rubber: a darker band near the middle
     col *= (1.0 - 0.35 * np.exp(-((lat - 0.3) ** 2) / 2.0))[:, None]
@@ -94,7 +94,7 @@ def asphalt(uv: np.ndarray, half_width: float, seed: int) -> np.ndarray:
     paint = edge | centre | slot
     col[paint] = 0.75
     # tar patches (dark blotches) and sealed cracks: trackable features at several scales
-    patch = fbm(s * 0.25 + 11.0, lat * 0.25, 2, seed + 9) > 0.66
+    patch = value_noise(s * 0.25 + 11.0, lat * 0.25, seed + 9) > 0.7
     col[patch & ~paint] *= 0.6
     return col
 

@@ -92,7 +92,7 @@ def test_output_files(result):
                      "metrics_summary.json", "plots"]
     assert json.loads((out / "metrics_summary.json").read_text()) == summary
     details = json.loads((out / "metrics_details.json").read_text())
-    assert details["protocol"]["vmaf_model"] == "vmaf_v0.6.1"
+    assert details["protocol"]["vmaf_model"] == "vmaf_v0.6.1" and details["protocol"]["libvmaf_version"]
     assert len(details["sequences"][SEQ]["views"]["ts_test_b"]["per_frame"]) == 4
     rows = list(csv.DictReader((out / "metrics.csv").open()))
     assert [r["sequence"] for r in rows] == [SEQ, "mean"]
@@ -195,3 +195,16 @@ def test_broken_gt_file_is_a_one_line_error(gt, submission, tmp_path, workers):
         evaluate(submission, gt2, vmaf=False, workers=workers, out_dir=tmp_path / "out")
     assert not isinstance(err.value, InvalidSubmission)
     assert not (tmp_path / "out").exists()
+
+
+def test_public_signature_and_sequence_selection(gt, submission, tmp_path):
+    import inspect
+
+    params = list(inspect.signature(evaluate).parameters)
+    assert params[:9] == ["submission_dir", "gt_root", "out_dir", "sequences", "vmaf", "workers", "stride",
+                          "progress", "ffmpeg"]
+    s = evaluate(submission, gt, None, [SEQ], False, 1, 1, False, None)
+    assert list(s["sequences"]) == [SEQ] and s["sequences"][SEQ]["vmaf"] is None
+    with pytest.raises(InvalidSubmission) as err:
+        evaluate(submission, gt, sequences=["not-a-sequence"], vmaf=False)
+    assert "requested sequence is not in the GT root" in err.value.problems[0]

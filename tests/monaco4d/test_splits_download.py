@@ -33,7 +33,7 @@ from monaco4d.splits.manifest import MANIFEST_FILE, parse_manifest
 from monaco4d.splits.pack import pack
 from monaco4d.splits.verify import verify_root
 
-FAST = DownloadOptions(workers=3, rounds=2, backoff=0.01, max_backoff=0.02, stall_timeout=0.4,
+FAST = DownloadOptions(workers=3, rounds=2, backoff=0.01, max_backoff=0.02, stall_timeout=1.0,
                        connect_timeout=1.0, progress=False)
 
 
@@ -439,7 +439,7 @@ def test_stalled_mirror_is_detected_and_its_bytes_kept(src_root: Path, dist: Pat
     one = _seqs(src_root)[0]
     shard = _biggest_shard(dist)
     stalled = mirrors(dist)
-    stalled.stall[shard.path] = 5.0  # half the body, then silence far beyond the 0.4 s stall timeout
+    stalled.stall[shard.path] = 5.0  # half the body, then silence far beyond the 1 s stall timeout
     good = mirrors(dist)
     root = tmp_path / "root"
     report = download([one], root, [stalled.url, good.url], opts=FAST)

@@ -231,3 +231,16 @@ def test_to_uint8_rgb():
 def test_parse_meta_rejects_non_object(tmp_path):
     meta, problems = parse_submission_meta(tmp_path / "s.json", [1, 2])
     assert meta is None and problems == [f"{tmp_path / 's.json'}: expected a JSON object, got list"]
+
+
+def test_empty_submission_and_nan_time(gt, sub):
+    shutil.rmtree(sub / SEQ)
+    edit_meta(sub, lambda o: o.update(sequences={}))
+    problems = validate_submission(sub, gt)
+    assert len(problems) == 1 and "no sequences submitted" in problems[0]
+    (sub / SUBMISSION_FILE).write_text(json.dumps({
+        "format": "monaco4d-submission", "version": "1.0", "method": {"name": "m"},
+        "sequences": {SEQ: {"time_per_frame_s": float("nan")}}}))
+    problems = validate_submission(sub, gt)
+    assert any("time_per_frame_s: must be a positive number of seconds, got nan" in p for p in problems)
+    assert any("missing sequence directory" in p for p in problems)

@@ -96,10 +96,13 @@ def test_layers_coherent(seq):
 def test_gt_consistency_same_car_point(seq, world):
     """Back-project depth at t, move by flow3d, express the point in the car's body frame at t+1:
     it is the same body point as at t (median error < 1 cm), away from the spinning wheels and
-    the DRS flap, on dynamic pixels visible in both frames."""
+    the DRS flap, on dynamic pixels visible in both frames; wheel pixels are the same point of
+    the spinning, steering wheel frame."""
+    from monaco4d.synth.car import PART_NAMES, WHEEL_R
+
     an, car = world.animator, world.cars[0]
     times = np.arange(seq.num_frames + 1) / 30.0
-    errs = []
+    errs, wheel_errs = [], []
     for c in seq.cameras(modality="trackside"):
         for t in range(c.first, c.last):
             m, fv = seq.mask(c, t), seq.flowvalid(c, t)
@@ -110,17 +113,28 @@ def test_gt_consistency_same_car_point(seq, world):
             uv = pixel_grid(c.width, c.height)[dyn]
             x0 = unproject_points(uv, d[dyn], c.K(t), c.w2c(t))
             x1 = x0 + f[dyn]
-            b0, b1 = an.state(car, times[t]).body, an.state(car, times[t + 1]).body
+            s0, s1 = an.state(car, times[t]), an.state(car, times[t + 1])
+            b0, b1 = s0.body, s1.body
             l0 = (x0 - b0[:3, 3]) @ b0[:3, :3]
             l1 = (x1 - b1[:3, 3]) @ b1[:3, :3]
             near_wheel = (np.abs(np.abs(l0[:, 0]) - 1.8) < 0.45) & (l0[:, 2] < 0.85)
             flap = l0[:, 0] < -2.15
             keep = ~near_wheel & ~flap
             errs.append(np.linalg.norm(l1 - l0, axis=1)[keep])
+            # wheels: the same point in the spinning, steering wheel frame
+            for k in range(2, len(PART_NAMES)):
+                w0, w1 = s0.parts[k], s1.parts[k]
+                q0 = (x0 - w0[:3, 3]) @ w0[:3, :3]
+                q1 = (x1 - w1[:3, 3]) @ w1[:3, :3]
+                on = (np.hypot(q0[:, 0], q0[:, 2]) < WHEEL_R + 0.005) & (np.abs(q0[:, 1]) < 0.24)
+                wheel_errs.append(np.linalg.norm(q1 - q0, axis=1)[on])
     e = np.concatenate(errs)
     assert len(e) > 200
     assert np.median(e) < 0.01
     assert np.percentile(e, 99) < 0.01
+    ew = np.concatenate(wheel_errs)
+    assert len(ew) > 20
+    assert np.median(ew) < 0.01
 
 
 def test_photometric_warp(seq):
@@ -318,3 +332,24 @@ def test_demo_preset_validates(tmp_path):
     zoom = seq.camera("drone-zoom")
     assert len({round(float(k[0, 0]), 3) for k in zoom.Ks}) >= 3
     assert {c.parent for c in seq.cameras(modality="onboard")} == {"1", "2"}
+
+
+def test_moving_cameras_consistent(tmp_path):
+    """Onboard (rigid to the cars) and drone cameras, including the zoom drone's per-frame K,
+    pass the deep ground-truth check; onboard cameras see their own bodywork with zero image motion."""
+    from monaco4d.consistency import check_dataset
+    from monaco4d.dataset import project_scene_flow
+
+    root = generate(tmp_path / "moving", cars=2, width=48, height=27, frames=4, trackside=0,
+                    modalities=("onboard", "drone"), preset="demo", progress=False)
+    seq = Dataset(root)[0]
+    assert len(seq.cameras(modality="onboard")) == 14 and len(seq.cameras(modality="drone")) == 3
+    assert check_dataset(root) == []
+    cam = seq.camera("onb-car1-tcam-fwd")
+    own = seq.mask(cam, 0) == 1
+    assert own.sum() > 20  # the airbox T-cam sees its own car's bodywork
+    flow = project_scene_flow(seq.depth(cam, 0), seq.flow3d(cam, 0), cam, 0)
+    still = np.linalg.norm(flow[own], axis=-1) < 0.05  # bodywork is still; the spinning front wheels are not
+    assert still.mean() > 0.7
+    zoom = seq.camera("drone-zoom")
+    assert len({round(float(k[0, 0]), 3) for k in zoom.Ks}) >= 2

@@ -73,7 +73,8 @@ DEFECTS = {
                          "mask/ts00/000002.png: sky pixels disagree with depth"),
     "flowvalid bits": (lambda r: _png(r, "flowvalid", "ts00", 1, np.full((12, 16), 32, np.uint8)),
                        "bits set outside"),
-    "missing sequence dir": (lambda r: shutil.rmtree(r / D), "sequence directory listed in monaco4d.json does not exist"),
+    "missing sequence dir": (lambda r: shutil.rmtree(r / D),
+                             "sequence directory listed in monaco4d.json does not exist"),
     "malformed cameras.json": (lambda r: (r / D / "cameras.json").write_text("{"), "cameras.json: malformed JSON"),
     "stray entry": (lambda r: (r / "notes.txt").write_text("x"), "notes.txt: not part of the dataset"),
 }
