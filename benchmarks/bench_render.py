@@ -131,7 +131,10 @@ def main() -> int:
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--quick", action="store_true", help="only 160x90 with 2k and 10k Gaussians")
     ap.add_argument("--brute-budget-s", type=float, default=60.0, help="skip brute force above this estimate")
-    ap.add_argument("--dense-max-elements", type=float, default=6e7, help="skip dense tiles above this block size")
+    ap.add_argument("--dense-max-elements", type=float, default=1.5e7, help="skip dense tiles above this block size")
+    ap.add_argument("--sizes", default="160x90,320x180", help="comma-separated WxH list")
+    ap.add_argument("--counts", default="2000,10000,50000", help="comma-separated Gaussian counts")
+    ap.add_argument("--no-memory", action="store_true", help="skip the peak-memory subprocess")
     ap.add_argument("--threads", type=int, default=0, help="torch.set_num_threads (0 = leave the default)")
     ap.add_argument("--memory-child", nargs=3, type=int, metavar=("W", "H", "N"), help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -141,10 +144,12 @@ def main() -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, threads {torch.get_num_threads()}, reps {args.reps}")
-    sizes = [(160, 90), (320, 180)] if not args.quick else [(160, 90)]
-    counts = [2000, 10000, 50000] if not args.quick else [2000, 10000]
+    sizes = [tuple(int(v) for v in wh.split("x")) for wh in args.sizes.split(",")]
+    counts = [int(n) for n in args.counts.split(",")]
+    if args.quick:
+        sizes, counts = [(160, 90)], [2000, 10000]
     # one small scene where the brute-force reference can actually run within the budget
-    cases = [(160, 90, 300)] + [(W, H, N) for W, H in sizes for N in counts]
+    cases = ([(160, 90, 300)] if (160, 90) in sizes else []) + [(W, H, N) for W, H in sizes for N in counts]
     hdr = f"{'res':>8} {'N':>6} {'contrib/px':>10} {'torch ms (min)':>16} {'cpu ms':>7} {'dense ms':>10} {'x dense':>8} {'brute ms':>10} {'x brute':>8}"  # noqa: E501
     print(hdr)
     for W, H, N in cases:
@@ -176,7 +181,7 @@ def main() -> int:
             f"{dense:>10} {x_dense:>8} {brute:>10} {x_brute:>8}",
             flush=True,
         )
-    if not args.quick:
+    if not (args.quick or args.no_memory):
         res = subprocess.run(
             [sys.executable, __file__, "--memory-child", "320", "180", "50000"],
             capture_output=True,

@@ -178,7 +178,7 @@ def make_cars(n: int, rng: np.random.Generator) -> list[CarSpec]:
         number_col = np.array([0.9, 0.75, 0.05]) if i % 2 == 0 else np.array([0.9, 0.9, 0.9])
         lag = 0.0 if i == 0 else 0.12 + 0.3 * (i - 1) + float(rng.uniform(0.0, 0.05))
         gain = 0.0 if i == 0 else float(rng.uniform(0.04, 0.09))
-        cars.append(CarSpec(i + 1, f"car{i + 1}", int(rng.integers(1, 99)), np.stack([primary, accent, number_col]),
+        cars.append(CarSpec(i + 1, f"car_{i + 1}", int(rng.integers(1, 99)), np.stack([primary, accent, number_col]),
                             _LANES[i % len(_LANES)], lag, gain))
     return cars
 

@@ -31,6 +31,7 @@ from monaco4d.synth.track import SECTIONS, SPEED_SCALE
 from monaco4d.synth.world import World, build_world
 
 MAX_CARS = 8
+MAX_SIZE = 8192
 MODALITY_NAMES = ("trackside", "onboard", "drone", "hemisphere")
 
 
@@ -161,6 +162,8 @@ def generate(out: Path, preset: str = "tiny", section: str = "main-straight", ca
     workers = _positive_int("--workers", workers)
     W = _positive_int("--width", p.width if width is None else width)
     H = _positive_int("--height", p.height if height is None else height)
+    if max(W, H) > MAX_SIZE:
+        raise Monaco4DError(f"--width/--height: at most {MAX_SIZE} pixels, got {W}x{H}")
     n_ts = _positive_int("--trackside", p.trackside if trackside is None else trackside, minimum=0)
     n_hemi = _positive_int("--hemisphere", p.hemisphere if hemisphere is None else hemisphere, minimum=0)
     ss = _positive_int("--supersample", p.supersample if supersample is None else supersample)
@@ -201,7 +204,8 @@ def generate(out: Path, preset: str = "tiny", section: str = "main-straight", ca
                 "generator": "monaco4d.synth", "generator_version": GENERATOR_VERSION, "seed": seed,
                 "preset": preset,
                 "lens": {"focal_length_mm": rigs.FOCAL_MM, "sensor_width_mm": rigs.SENSOR_W_MM,
-                         "sensor_height_mm": rigs.SENSOR_H_MM, "hfov_deg": round(hfov_deg(K0, W), 3)},
+                         "sensor_height_mm": rigs.SENSOR_H_MM},
+                "hfov_deg": round(hfov_deg(K0, W), 3),
                 "render_fps": base_fps, "stride": stride, "width": W, "height": H,
                 "supersampling": ss, "speed_scale": SPEED_SCALE,
                 "renderer": "embree ray casting (embreex), Lambert + Blinn-Phong, shadow rays",

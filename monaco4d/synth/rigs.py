@@ -94,7 +94,7 @@ def hemisphere(world: World, n_per_car: int, width: int, height: int, t0: float)
             r = 6.5
             off = np.array([math.cos(az) * math.cos(elev), math.sin(az) * math.cos(elev), math.sin(elev)]) * r
             eye = centre + body[:3, :3] @ off
-            cams.append(_static(f"hemi-{car.name}-{j:02d}", "hemisphere", "init", K, look_at(eye, centre),
+            cams.append(_static(f"hemi-car{car.instance_id}-{j:02d}", "hemisphere", "init", K, look_at(eye, centre),
                                 width, height, 0, 0))
     return cams
 
@@ -122,7 +122,7 @@ def onboard(world: World, times: np.ndarray, width: int, height: int) -> list[Ca
             e = np.asarray(eye)
             c2w_body = np.linalg.inv(look_at(e, e + np.asarray(fwd)))
             w2cs = np.stack([np.linalg.inv(b @ c2w_body) for b in bodies])
-            cams.append(Camera(f"onb-{car.name}-{name}", "onboard", "train", width, height,
+            cams.append(Camera(f"onb-car{car.instance_id}-{name}", "onboard", "train", width, height,
                                np.repeat(K[None], len(times), 0), w2cs, 0, len(times) - 1,
                                parent=str(car.instance_id), extra={"mount": name}))
     return cams

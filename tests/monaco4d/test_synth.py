@@ -50,8 +50,9 @@ def test_tiny_layout(tiny_root, seq):
     assert all(c.first == c.last == 0 for c in seq.cameras(split="init"))
     prov = seq.meta.provenance
     assert prov["generator"] == "monaco4d.synth" and prov["seed"] == 7 and prov["preset"] == "tiny"
-    assert prov["lens"] == {"focal_length_mm": 12.0, "sensor_width_mm": 23.76, "sensor_height_mm": 13.365,
-                            "hfov_deg": pytest.approx(89.4, abs=0.1)}
+    assert prov["lens"] == {"focal_length_mm": 12.0, "sensor_width_mm": 23.76, "sensor_height_mm": 13.365}
+    assert prov["hfov_deg"] == pytest.approx(89.4, abs=0.1)
+    assert [i.name for i in seq.meta.instances] == ["car_1"]
     for c in seq.cameras():
         assert (c.width, c.height) == (160, 90)
         assert hfov_deg(c.K(0), c.width) == pytest.approx(89.4, abs=0.1)
