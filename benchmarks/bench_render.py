@@ -117,13 +117,25 @@ def scene_stats(params, vm, K, W, H) -> dict:
     return {"mean_alpha": float(out.alphas.mean()), "contributors_per_px": float(n.mean())}
 
 
+def _peak_rss_mb() -> float:
+    """This process's peak resident set (VmHWM). ru_maxrss would do, but Linux carries it across
+    exec from the parent, so a child started by a big parent would report the parent's peak."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
 def peak_memory_child(W: int, H: int, N: int) -> None:
-    """Run in a subprocess: print JSON with ru_maxrss before and after one forward+backward."""
+    """Run in a subprocess: print JSON with the peak RSS before and after one forward+backward."""
     params, vm, K = make_scene(N, W, H)
-    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    base = _peak_rss_mb()
     _fwd_bwd_torch(params, vm, K, W, H)()
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    print(json.dumps({"baseline_mb": base / 1024, "peak_mb": peak / 1024}))
+    print(json.dumps({"baseline_mb": base, "peak_mb": _peak_rss_mb()}))
 
 
 def main() -> int:
@@ -131,6 +143,7 @@ def main() -> int:
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--quick", action="store_true", help="only 160x90 with 2k and 10k Gaussians")
     ap.add_argument("--brute-budget-s", type=float, default=60.0, help="skip brute force above this estimate")
+    ap.add_argument("--brute-max-pairs", type=float, default=6e7, help="skip brute force above N*H*W")
     ap.add_argument("--dense-max-elements", type=float, default=1.5e7, help="skip dense tiles above this block size")
     ap.add_argument("--sizes", default="160x90,320x180", help="comma-separated WxH list")
     ap.add_argument("--counts", default="2000,10000,50000", help="comma-separated Gaussian counts")
@@ -170,7 +183,8 @@ def main() -> int:
         t0 = time.perf_counter()
         _fwd_bwd_brute(small, svm, sK, W, H)()
         est = (time.perf_counter() - t0) * N / 200
-        if est <= args.brute_budget_s:
+        # its autograd graph keeps ~40 bytes per (pixel, Gaussian): cap that too
+        if est <= args.brute_budget_s and N * W * H <= args.brute_max_pairs:
             bmed, _, _ = _time(_fwd_bwd_brute(params, vm, K, W, H), 1)
             brute, x_brute = f"{bmed:.0f}", f"{bmed / med:.0f}"
         else:
