@@ -131,9 +131,19 @@ class Sequence:
             raise IndexError(f"{layer} is not defined for the last frame ({t}) of camera {c.id}")
         return c, LAYERS[layer].path(self.path, c.id, t)
 
-    def _sized(self, c: Camera, path: Path, arr: np.ndarray) -> np.ndarray:
+    def _load(self, layer: str, cam: str | Camera, t: int) -> np.ndarray:
+        """Decode one layer file, checked against the LAYERS table and the camera's size."""
+        c, p = self._checked(layer, cam, t)
+        spec = LAYERS[layer]
+        if spec.ext == "exr":
+            arr = io.read_exr(p, spec.channels)
+        else:
+            arr = io.read_png(p)
+            if arr.dtype != np.dtype(spec.dtype) or arr.ndim != 2:
+                raise FormatError(p, f"{layer} must be a {np.dtype(spec.dtype).itemsize * 8}-bit single-channel PNG, "
+                                     f"got {arr.dtype} with shape {arr.shape}")
         if arr.shape[:2] != (c.height, c.width):
-            raise FormatError(path, f"size {arr.shape[1]}x{arr.shape[0]} differs from camera {c.width}x{c.height}")
+            raise FormatError(p, f"size {arr.shape[1]}x{arr.shape[0]} differs from camera {c.width}x{c.height}")
         return arr
 
     def rgb(self, cam: str | Camera, t: int) -> np.ndarray:
@@ -143,34 +153,23 @@ class Sequence:
 
     def depth(self, cam: str | Camera, t: int) -> np.ndarray:
         """z-depth in metres ``float32 [H, W]``, +inf where no surface."""
-        c, p = self._checked("depth", cam, t)
-        return self._sized(c, p, io.read_exr(p, ("Z",)))
+        return self._load("depth", cam, t)
 
     def normals(self, cam: str | Camera, t: int) -> np.ndarray:
         """World-space unit normals ``float32 [H, W, 3]``, 0 on sky."""
-        c, p = self._checked("normal", cam, t)
-        return self._sized(c, p, io.read_exr(p, ("X", "Y", "Z")))
+        return self._load("normal", cam, t)
 
     def mask(self, cam: str | Camera, t: int) -> np.ndarray:
         """Instance ids ``uint16 [H, W]``: 0 static, 1..65534 instance, 65535 sky."""
-        c, p = self._checked("mask", cam, t)
-        m = io.read_png(p)
-        if m.dtype != np.uint16 or m.ndim != 2:
-            raise FormatError(p, f"mask must be a 16-bit single-channel PNG, got {m.dtype} with shape {m.shape}")
-        return self._sized(c, p, m)
+        return self._load("mask", cam, t)
 
     def flow3d(self, cam: str | Camera, t: int) -> np.ndarray:
         """World-space displacement t -> t+1 ``float32 [H, W, 3]`` (m); NaN on sky."""
-        c, p = self._checked("flow3d", cam, t)
-        return self._sized(c, p, io.read_exr(p, ("X", "Y", "Z")))
+        return self._load("flow3d", cam, t)
 
     def flowvalid(self, cam: str | Camera, t: int) -> np.ndarray:
         """flowvalid bitmask ``uint8 [H, W]`` (monaco4d.schema.FLOW_*)."""
-        c, p = self._checked("flowvalid", cam, t)
-        m = io.read_png(p)
-        if m.dtype != np.uint8 or m.ndim != 2:
-            raise FormatError(p, f"flowvalid must be an 8-bit single-channel PNG, got {m.dtype} {m.shape}")
-        return self._sized(c, p, m)
+        return self._load("flowvalid", cam, t)
 
     def optical_flow(self, cam: str | Camera, t: int) -> np.ndarray:
         """Derived optical flow t -> t+1 ``float32 [H, W, 2]`` for this camera (see

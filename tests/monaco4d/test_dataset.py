@@ -107,3 +107,12 @@ def test_project_scene_flow_moving_camera(tree):
     assert flow.shape == (H, W, 2)
     np.testing.assert_allclose(flow[mask == 1], 0.0, atol=1e-3)
     assert np.abs(flow[mask == 0]).max() > 0.1  # the static ground moves in this camera
+
+
+def test_wrong_png_kind_is_format_error(tmp_path):
+    root = write_tree(tmp_path / "r")
+    from monaco4d import io
+
+    io.write_png(root / SEQ / "mask" / "ts00" / "000001.png", np.zeros((H, W), np.uint8))
+    with pytest.raises(FormatError, match="mask must be a 16-bit single-channel PNG, got uint8"):
+        Dataset(root)[SEQ].mask("ts00", 1)
