@@ -79,23 +79,49 @@ def read_png(path: str | Path) -> np.ndarray:
     return img
 
 
+def rgb8_header_problem(hdr: dict, size: tuple[int, int] | None = None, size_label: str = "the expected") -> str | None:
+    """Why a parsed PNG header (:func:`png_header`) is not an 8-bit RGB image of ``size``
+    ``(width, height)``, or None. Shared by the loaders and the submission validator."""
+    if hdr["bit_depth"] != 8:
+        return f"expected an 8-bit RGB PNG, found a {hdr['bit_depth']}-bit PNG"
+    if hdr["channels"] != 3 or hdr["palette"]:
+        kind = "palette" if hdr["palette"] else {1: "greyscale", 2: "greyscale+alpha", 4: "RGBA"}[hdr["channels"]]
+        return f"expected an 8-bit RGB PNG, found a {kind} PNG"
+    if size is not None and (hdr["width"], hdr["height"]) != tuple(size):
+        return f"size {hdr['width']}x{hdr['height']} differs from {size_label} {size[0]}x{size[1]}"
+    return None
+
+
+def png_chunk_problem(data: bytes) -> str | None:
+    """Structural check of a whole PNG file's bytes without decompressing pixels: every chunk's
+    length and CRC, at least one IDAT and a final IEND. Catches truncated and corrupted files."""
+    import zlib
+
+    pos, seen_idat = 8, False
+    while True:
+        if pos + 8 > len(data):
+            return "corrupt or truncated PNG (no IEND chunk)"
+        length = int.from_bytes(data[pos:pos + 4], "big")
+        kind = data[pos + 4:pos + 8]
+        end = pos + 8 + length + 4
+        if end > len(data):
+            return f"corrupt or truncated PNG (chunk {kind!r} runs past the end of the file)"
+        if zlib.crc32(data[pos + 4:end - 4]) != int.from_bytes(data[end - 4:end], "big"):
+            return f"corrupt PNG (CRC mismatch in chunk {kind.decode('latin-1')!r})"
+        seen_idat |= kind == b"IDAT"
+        if kind == b"IEND":
+            return None if seen_idat else "corrupt PNG (no image data)"
+        pos = end
+
+
 def read_rgb8(path: str | Path, size: tuple[int, int] | None = None) -> np.ndarray:
     """Read an 8-bit, 3-channel RGB PNG as ``uint8 [H, W, 3]``; anything else is a FormatError.
 
     ``size`` is an optional expected ``(width, height)``, checked from the header before decoding.
     """
-    hdr = png_header(path)
-    if hdr["bit_depth"] != 8:
-        raise FormatError(path, f"expected an 8-bit PNG, found {hdr['bit_depth']}-bit")
-    if hdr["palette"]:
-        raise FormatError(path, "expected an RGB PNG, found a palette PNG")
-    if hdr["channels"] != 3:
-        kind = {1: "greyscale", 2: "greyscale+alpha", 4: "RGBA"}[hdr["channels"]]
-        raise FormatError(path, f"expected a 3-channel RGB PNG, found {kind}")
-    if size is not None and (hdr["width"], hdr["height"]) != tuple(size):
-        raise FormatError(
-            path, f"size {hdr['width']}x{hdr['height']} differs from the expected {size[0]}x{size[1]}"
-        )
+    problem = rgb8_header_problem(png_header(path), size)
+    if problem:
+        raise FormatError(path, problem)
     return read_png(path)
 
 

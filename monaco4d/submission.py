@@ -20,8 +20,6 @@ from __future__ import annotations
 import json
 import math
 import re
-import struct
-import zlib
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from monaco4d import io
 from monaco4d.errors import FormatError, Monaco4DError
 
 SUBMISSION_FORMAT = "monaco4d-submission"
@@ -36,7 +35,6 @@ SUBMISSION_VERSION = "1.0"
 SUBMISSION_FILE = "submission.json"
 _SUPPORTED_MAJOR = 1
 _FRAME_RE = re.compile(r"^(\d+)\.png$", re.IGNORECASE)
-_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
 # ------------------------------------------------------------------------------- submission.json
@@ -188,36 +186,16 @@ def png_problem(path: Path, width: int, height: int, check_crc: bool = True) -> 
     Reads the file but does not decompress pixel data: chunk lengths, CRCs, IHDR first, at least one
     IDAT and a final IEND are checked, which catches truncated and corrupted files."""
     try:
-        data = Path(path).read_bytes() if check_crc else Path(path).open("rb").read(33)
-    except OSError as err:
-        return f"{path}: cannot read ({err.strerror})"
-    if len(data) < 33 or data[:8] != _PNG_SIGNATURE or data[12:16] != b"IHDR":
-        return f"{path}: not a PNG file"
-    w, h, depth, ctype = struct.unpack(">IIBB", data[16:26])
-    if depth != 8:
-        return f"{path}: expected an 8-bit RGB PNG, found a {depth}-bit PNG"
-    if ctype != 2:
-        kind = {0: "greyscale", 3: "palette", 4: "greyscale+alpha", 6: "RGBA"}.get(ctype, f"colour type {ctype}")
-        return f"{path}: expected an 8-bit RGB PNG, found a {kind} PNG"
-    if (w, h) != (width, height):
-        return f"{path}: size {w}x{h} differs from the GT camera's {width}x{height}"
-    if not check_crc:
-        return None
-    pos, seen_idat = 8, False
-    while True:
-        if pos + 8 > len(data):
-            return f"{path}: corrupt or truncated PNG (no IEND chunk)"
-        length, ctype_b = struct.unpack(">I4s", data[pos:pos + 8])
-        end = pos + 8 + length + 4
-        if end > len(data):
-            return f"{path}: corrupt or truncated PNG (chunk {ctype_b!r} runs past the end of the file)"
-        crc = struct.unpack(">I", data[end - 4:end])[0]
-        if zlib.crc32(data[pos + 4:end - 4]) != crc:
-            return f"{path}: corrupt PNG (CRC mismatch in chunk {ctype_b.decode('latin-1')!r})"
-        seen_idat |= ctype_b == b"IDAT"
-        if ctype_b == b"IEND":
-            return None if seen_idat else f"{path}: corrupt PNG (no image data)"
-        pos = end
+        hdr = io.png_header(path)
+    except FormatError as err:
+        return str(err)
+    problem = io.rgb8_header_problem(hdr, (width, height), size_label="the GT camera's")
+    if problem is None and check_crc:
+        try:
+            problem = io.png_chunk_problem(Path(path).read_bytes())
+        except OSError as err:
+            problem = f"cannot read ({err.strerror})"
+    return f"{path}: {problem}" if problem else None
 
 
 # ------------------------------------------------------------------------------- layout
