@@ -11,6 +11,8 @@ order (sequences in GT order, cameras in cameras.json order), so scores do not d
 from __future__ import annotations
 
 import math
+import os
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +24,7 @@ from monaco4d.submission import ViewPlan, check_submission
 SUMMARY_FORMAT_VERSION = "1.0"
 METRIC_KEYS = ("vmaf", "psnr", "mpsnr", "delta_psnr", "ssim", "time_per_frame_s", "ve", "pe")
 COUNT_KEYS = ("views", "frames", "empty_mask_images")
+FRAME_THREADS = min(2, os.cpu_count() or 1)  # decode + score threads per view
 
 
 class _Stop(Exception):
@@ -70,7 +73,7 @@ def score_view(plan: ViewPlan, vmaf: bool = True, ffmpeg: str | None = None, ssi
     and before waiting for libvmaf (the sequential evaluator starts the next view's libvmaf there).
     A render that cannot be decoded raises :class:`InvalidSubmission`; a broken GT file FormatError."""
     from monaco4d import io
-    from monaco4d.metrics.accumulator import ViewAccumulator
+    from monaco4d.metrics.accumulator import ViewAccumulator, score_frame
 
     acc = ViewAccumulator(plan.sequence, plan.camera)
     lp = None
@@ -83,18 +86,27 @@ def score_view(plan: ViewPlan, vmaf: bool = True, ffmpeg: str | None = None, ssi
         run = start_view_vmaf(plan, ffmpeg, vmaf_threads)
     try:
         lp_scores = []
-        for i, t in enumerate(plan.frames):
+
+        def decode_and_score(i: int):
             try:
                 pred = io.read_rgb8(plan.renders[i], size=plan.size)
             except FormatError as err:
                 raise InvalidSubmission([str(err)]) from None
             gt = io.read_rgb8(plan.gt_rgb[i], size=plan.size)
             mask = _read_mask(plan.gt_mask[i], plan.size) if plan.gt_mask is not None else None
-            acc.update(t, pred, gt, mask, with_ssim=ssim)
-            if lp is not None:
-                lp_scores.append(lp(pred, gt))
-            if on_frame is not None:
-                on_frame()
+            scores = score_frame(plan.frames[i], pred, gt, mask, with_ssim=ssim)
+            return scores, (lp(pred, gt) if lp is not None else None)
+
+        # PNG decoding and the metric kernels release the GIL: two threads keep both cores busy once
+        # libvmaf is done. Results are consumed in frame order, so scores do not depend on threading.
+        threads = 1 if lp is not None else FRAME_THREADS
+        with ThreadPoolExecutor(max_workers=threads) as pool:
+            for scores, lp_score in pool.map(decode_and_score, range(len(plan.frames))):
+                acc.add(scores)
+                if lp is not None:
+                    lp_scores.append(lp_score)
+                if on_frame is not None:
+                    on_frame()
         if lp is not None:
             acc.lpips = lp_scores
         if before_vmaf_wait is not None:

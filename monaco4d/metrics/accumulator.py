@@ -37,6 +37,13 @@ def _mean(values: list[float]) -> float | None:
     return math.fsum(values) / len(values) if values else None
 
 
+def score_frame(frame: int, pred, gt, mask=None, with_ssim: bool = True) -> FrameScores:
+    """The scores of one image (pure: safe to run in several threads)."""
+    p, m = psnr_and_masked(pred, gt, mask)
+    s = ssim_fn(pred, gt) if with_ssim else None
+    return FrameScores(frame=frame, psnr=p, mpsnr=m, ssim=s, mask_empty=mask is not None and m is None)
+
+
 @dataclass
 class ViewAccumulator:
     """Scores of one test view, frame by frame in evaluated (time) order."""
@@ -49,9 +56,7 @@ class ViewAccumulator:
 
     def update(self, frame: int, pred, gt, mask=None, with_ssim: bool = True) -> FrameScores:
         """Score one image: pred, gt ``[H, W, 3]``; mask uint16 ``[H, W]`` or None (no M-PSNR)."""
-        p, m = psnr_and_masked(pred, gt, mask)
-        s = ssim_fn(pred, gt) if with_ssim else None
-        return self.add(FrameScores(frame=frame, psnr=p, mpsnr=m, ssim=s, mask_empty=mask is not None and m is None))
+        return self.add(score_frame(frame, pred, gt, mask, with_ssim))
 
     def add(self, scores: FrameScores) -> FrameScores:
         if self.frames and scores.frame <= self.frames[-1].frame:
