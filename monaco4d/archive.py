@@ -224,6 +224,17 @@ class _Writer:
             if not stat.S_ISDIR(st.st_mode):
                 raise self.fail(member, f"path conflicts with an existing non-directory {cur.name!r}")
 
+    def install(self, m: _Member, open_data) -> None:
+        """Admit one member and create it; ``open_data()`` returns its data stream (files only)."""
+        rel = self.admit(m)
+        if m.kind == "dir":
+            if rel is not None:
+                self.make_dir(m.name, rel)
+            return
+        assert rel is not None
+        with open_data() as src:
+            self.write_file(m.name, rel, src, m.size)
+
     def make_dir(self, member: str, rel: PurePosixPath) -> None:
         self._ensure_dir(member, rel)
         self._target(member, rel)
@@ -308,16 +319,14 @@ def _extract_tar(archive: Path, w: _Writer, compressed: bool) -> None:
     try:
         with tarfile.open(archive, mode="r:gz" if compressed else "r:") as tf:
             for m, info in _tar_members(archive, tf, w):
-                rel = w.admit(m)
-                if m.kind == "dir":
-                    if rel is not None:
-                        w.make_dir(m.name, rel)
-                    continue
-                assert rel is not None
-                src = tf.extractfile(info)
-                if src is None:
-                    raise w.fail(m.name, "cannot read member data")
-                w.write_file(m.name, rel, src, m.size)
+
+                def open_data(m=m, info=info):
+                    src = tf.extractfile(info)
+                    if src is None:
+                        raise w.fail(m.name, "cannot read member data")
+                    return src
+
+                w.install(m, open_data)
     except (tarfile.TarError, EOFError, zlib.error) as err:
         raise w.fail(None, f"corrupt tar archive: {err}") from None
     except OSError as err:
@@ -364,18 +373,14 @@ def _extract_zip(archive: Path, w: _Writer) -> None:
         if declared_total > w.limits.max_total_bytes:
             raise w.fail(None, f"archive content too large ({declared_total} bytes > {w.limits.max_total_bytes})")
         for m, info in plan:
-            rel = w.admit(m)
-            if m.kind == "dir":
-                if rel is not None:
-                    w.make_dir(m.name, rel)
-                continue
-            assert rel is not None
-            try:
-                src = zf.open(info)
-            except (zipfile.BadZipFile, zlib.error, NotImplementedError, RuntimeError, EOFError) as err:
-                raise w.fail(m.name, f"cannot read member: {err}") from None
-            with src:
-                w.write_file(m.name, rel, src, m.size)
+
+            def open_data(m=m, info=info):
+                try:
+                    return zf.open(info)
+                except (zipfile.BadZipFile, zlib.error, NotImplementedError, RuntimeError, EOFError) as err:
+                    raise w.fail(m.name, f"cannot read member: {err}") from None
+
+            w.install(m, open_data)
 
 
 def safe_extract(
