@@ -63,6 +63,10 @@ def test_worker_killed_mid_scoring_is_requeued_and_scored_once(sqlite_url, tmp_p
             w1, fh1 = _worker(sqlite_url, gt_phases, data, tmp_path / "w1.log", {"MONACO4D_LB_SCORING_DELAY_S": "60"})
             sub_id = upload(c, submission_tar).json()["id"]
             assert wait_status(c, sub_id, ("scoring",), timeout=30)["attempts"] == 1
+            # the claim commits "scoring" just before the child is spawned: wait for the child to appear
+            deadline = time.monotonic() + 30
+            while not _scoring_children(sub_id) and time.monotonic() < deadline:
+                time.sleep(0.1)
             assert _scoring_children(sub_id), "the scoring subprocess runs"
             w1.kill()  # SIGKILL mid-scoring: no cleanup code runs
             w1.wait(10)
