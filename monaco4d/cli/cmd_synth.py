@@ -25,7 +25,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--trackside", type=int, default=None, help="number of trackside cameras (default: preset)")
     p.add_argument("--hemisphere", type=int, default=None, help="hemisphere views per car at frame 0 (default: preset)")
     p.add_argument("--modalities", default=None, metavar="LIST",
-                   help="comma-separated subset of trackside,onboard,drone,hemisphere (default: all of the preset)")
+                   help="comma-separated rigs from trackside,onboard,drone,hemisphere (default: the preset's; "
+                        "a rig named here is rendered even if the preset has none, e.g. onboard on tiny)")
     p.add_argument("--supersample", type=int, default=None,
                    help="colour samples per pixel side (default: preset; ground truth is always 1 sample)")
     p.add_argument("--workers", type=int, default=1, help="parallel rendering processes (default 1)")

@@ -56,15 +56,20 @@ def sequence_id(section: str, illumination: str, fps: float = BASE_FPS, stride: 
 
 
 def build_cameras(world: World, preset: Preset, times: np.ndarray, width: int, height: int,
-                  trackside: int, modalities: tuple[str, ...], hemisphere: int | None = None) -> list[Camera]:
-    """All cameras of the sequence. times ``[T]`` output frame times."""
+                  trackside: int, modalities: tuple[str, ...] | None, hemisphere: int | None = None) -> list[Camera]:
+    """All cameras of the sequence. times ``[T]`` output frame times.
+
+    ``modalities=None`` takes the preset's rigs; naming a modality explicitly adds its rig even where
+    the preset leaves it out (``tiny`` has no onboard cameras or drones by default)."""
+    explicit = modalities is not None
+    modalities = tuple(MODALITY_NAMES) if modalities is None else modalities
     cams: list[Camera] = []
     if "trackside" in modalities and trackside > 0:
         n_test = max(1, round(trackside * preset.test / preset.trackside)) if trackside >= 4 else 0
         cams += rigs.trackside(world, trackside, n_test, times, width, height)
-    if "onboard" in modalities and preset.onboard:
+    if "onboard" in modalities and (explicit or preset.onboard):
         cams += rigs.onboard(world, times, width, height)
-    if "drone" in modalities and preset.drones:
+    if "drone" in modalities and (explicit or preset.drones):
         cams += rigs.drones(world, times, width, height)
     n_hemi = preset.hemisphere if hemisphere is None else hemisphere
     if "hemisphere" in modalities and n_hemi > 0:
@@ -140,7 +145,8 @@ def generate(out: Path, preset: str = "tiny", section: str = "main-straight", ca
     ``workers``). Written to a temporary directory beside ``out`` and renamed into place, so a
     failure leaves nothing behind. ``trackside`` / ``hemisphere`` override the preset's trackside
     camera count / hemisphere views per car, and
-    ``modalities`` restricts the rigs (e.g. ``("trackside",)`` for a quick displacement measurement);
+    ``modalities`` chooses the rigs (e.g. ``("trackside",)`` for a quick displacement measurement;
+    a rig named here is rendered even where the preset has none by default);
     ``supersample`` overrides the preset's colour samples per pixel side (ground truth is unaffected).
     ``stats``, if given, receives timing and ray counts. Raises Monaco4DError on bad input.
     """
@@ -172,8 +178,8 @@ def generate(out: Path, preset: str = "tiny", section: str = "main-straight", ca
             or base_fps <= 0:
         raise Monaco4DError(f"--fps: must be a positive number, got {fps!r}")
     base_fps = float(base_fps)
-    mods = tuple(MODALITY_NAMES if modalities is None else modalities)
-    for m in mods:
+    mods = None if modalities is None else tuple(modalities)
+    for m in mods or ():
         _choice("--modalities", m, MODALITY_NAMES)
     out = Path(out)
     if out.exists() and not out.is_dir():

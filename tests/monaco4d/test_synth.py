@@ -354,3 +354,15 @@ def test_moving_cameras_consistent(tmp_path):
     assert still.mean() > 0.7
     zoom = seq.camera("drone-zoom")
     assert len({round(float(k[0, 0]), 3) for k in zoom.Ks}) >= 2
+
+
+def test_named_modalities_override_the_preset(tmp_path):
+    """``tiny`` has no onboard cameras or drones by default; naming them renders them anyway,
+    while leaving ``modalities`` out keeps the preset's own rigs."""
+    root = generate(tmp_path / "named", preset="tiny", width=40, height=24, frames=2, trackside=4, hemisphere=2,
+                    modalities=("trackside", "onboard", "drone"), progress=False)
+    mods = {c.modality for c in Dataset(root)[0].cameras()}
+    assert mods == {"trackside", "onboard", "drone"}
+    root = generate(tmp_path / "preset", preset="tiny", width=40, height=24, frames=2, trackside=4, hemisphere=2,
+                    progress=False)
+    assert {c.modality for c in Dataset(root)[0].cameras()} == {"trackside", "hemisphere"}
