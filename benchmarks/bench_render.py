@@ -52,37 +52,23 @@ def _time(fn, reps: int) -> tuple[float, float, float]:
     return statistics.median(walls), min(walls), min(cpus)
 
 
-def _fwd_bwd_torch(params, vm, K, W, H, **kw):
+def _fwd_bwd(kind: str, params, vm, K, W, H, **kw):
+    """A closure running forward + backward of one renderer: "torch" (the CPU backend), "dense"
+    (dense per-tile variant) or "brute" (every pixel x every Gaussian)."""
     from fastflowgs.render import rasterize
+    from fastflowgs.render.reference import render_brute_force, render_dense_tiles
 
     def run():
         for p in params:
             p.grad = None
-        out = rasterize(*params, vm, K, W, H, backend="torch", **kw)
-        (out.colors.sum() + out.depths.sum() + out.alphas.sum()).backward()
-
-    return run
-
-
-def _fwd_bwd_brute(params, vm, K, W, H):
-    from fastflowgs.render.reference import render_brute_force
-
-    def run():
-        for p in params:
-            p.grad = None
-        out = render_brute_force(*params, vm, K, W, H)
-        (out.colors.sum() + out.depths.sum() + out.alphas.sum()).backward()
-
-    return run
-
-
-def _fwd_bwd_dense(params, vm, K, W, H):
-    from fastflowgs.render.reference import render_dense_tiles
-
-    def run():
-        for p in params:
-            p.grad = None
-        col, a, d = render_dense_tiles(*params, vm, K, W, H)
+        if kind == "torch":
+            out = rasterize(*params, vm, K, W, H, backend="torch", **kw)
+            col, a, d = out.colors, out.alphas, out.depths
+        elif kind == "dense":
+            col, a, d = render_dense_tiles(*params, vm, K, W, H)
+        else:
+            out = render_brute_force(*params, vm, K, W, H)
+            col, a, d = out.colors, out.alphas, out.depths
         (col.sum() + d.sum() + a.sum()).backward()
 
     return run
@@ -134,7 +120,7 @@ def peak_memory_child(W: int, H: int, N: int) -> None:
     """Run in a subprocess: print JSON with the peak RSS before and after one forward+backward."""
     params, vm, K = make_scene(N, W, H)
     base = _peak_rss_mb()
-    _fwd_bwd_torch(params, vm, K, W, H)()
+    _fwd_bwd("torch", params, vm, K, W, H)()
     print(json.dumps({"baseline_mb": base, "peak_mb": _peak_rss_mb()}))
 
 
@@ -168,12 +154,12 @@ def main() -> int:
     for W, H, N in cases:
         params, vm, K = make_scene(N, W, H)
         st = scene_stats(params, vm, K, W, H)
-        med, mn, cpu = _time(_fwd_bwd_torch(params, vm, K, W, H), args.reps)
+        med, mn, cpu = _time(_fwd_bwd("torch", params, vm, K, W, H), args.reps)
         dense = "skipped"
         x_dense = "-"
         n_el = _dense_block_elements(params, vm, K, W, H)
         if n_el <= args.dense_max_elements:
-            dmed, _, _ = _time(_fwd_bwd_dense(params, vm, K, W, H), max(1, args.reps // 2))
+            dmed, _, _ = _time(_fwd_bwd("dense", params, vm, K, W, H), max(1, args.reps // 2))
             dense, x_dense = f"{dmed:.0f}", f"{dmed / med:.1f}"
         else:
             dense = f"skip({n_el / 1e6:.0f}M)"
@@ -181,11 +167,11 @@ def main() -> int:
         # brute force costs ~ N * H * W; calibrate on a 200-Gaussian run
         small, svm, sK = make_scene(200, W, H)
         t0 = time.perf_counter()
-        _fwd_bwd_brute(small, svm, sK, W, H)()
+        _fwd_bwd("brute", small, svm, sK, W, H)()
         est = (time.perf_counter() - t0) * N / 200
         # its autograd graph keeps ~40 bytes per (pixel, Gaussian): cap that too
         if est <= args.brute_budget_s and N * W * H <= args.brute_max_pairs:
-            bmed, _, _ = _time(_fwd_bwd_brute(params, vm, K, W, H), 1)
+            bmed, _, _ = _time(_fwd_bwd("brute", params, vm, K, W, H), 1)
             brute, x_brute = f"{bmed:.0f}", f"{bmed / med:.0f}"
         else:
             brute = f"~{est:.0f}s est"
