@@ -8,7 +8,8 @@ Per camera and frame:
   image, depth test against the t+1 depth map) must match the stored ones;
 - instance agreement: a visible moved instance pixel lands on the same instance at t+1;
 - photometric warping: the colour at the reprojected position in frame t+1 matches frame t
-  clearly better than with the flow scaled by 1.2 (the error of a flow 20 % off).
+  clearly better than with the flow scaled by 1.2 (the error of a flow 20 % off), on the pixels
+  where brightness constancy holds (surface orientation kept, sample inside the instance).
 Problems come back as ``path: problem`` lines, worst cameras first; :func:`deep_report` gives the
 per-camera figures.
 """
@@ -89,6 +90,11 @@ MASK_MAX_MISMATCH = 0.05    # fraction of visible dynamic pixels landing on anot
 PHOTO_MIN_RATIO = 1.25      # a flow 20 % off must warp at least this much worse than the stored flow
 PHOTO_MIN_PIXELS = 200      # evidence needed before the photometric check judges a camera
 FLOW_SCALE_PROBE = 1.2
+# Brightness constancy only holds where the surface keeps its orientation: a spinning tyre's tread
+# turns tens of degrees per frame and its shading changes with it, correctly. The photometric check
+# therefore uses pixels whose normal turns less than ~14 degrees and whose 2x2 sample at t+1 stays
+# on the same instance (no blending with the background at silhouettes).
+PHOTO_NORMAL_COS = 0.97
 
 
 @dataclass
@@ -143,6 +149,14 @@ def _bilinear(img: np.ndarray, uv: np.ndarray) -> np.ndarray:
             + im[y1, x0] * (1 - fx) * fy + im[y1, x1] * fx * fy)
 
 
+def _nearest(img: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Values of ``img [H, W, ...]`` at the pixel containing each uv ``[N, 2]`` (clipped to the image)."""
+    H, W = img.shape[:2]
+    x = np.clip(np.floor(uv[:, 0]).astype(np.int64), 0, W - 1)
+    y = np.clip(np.floor(uv[:, 1]).astype(np.int64), 0, H - 1)
+    return img[y, x]
+
+
 def _neighbour_ids(mask: np.ndarray, uv: np.ndarray) -> np.ndarray:
     """Mask ids of the 2x2 pixel centres around each uv ``[N, 2]`` -> ``[N, 4]``."""
     H, W = mask.shape
@@ -171,7 +185,7 @@ def check_frame_layers(seq, cam: Camera, t: int, rep: CameraReport) -> dict:
     if bad_n:
         rep.issues.append(FrameIssue(str(LAYERS["normal"].path(seq.path, cam.id, t)),
                                      f"{bad_n} normal(s) not unit length on surfaces or not 0 on sky", 1.0 + bad_n))
-    out = {"depth": depth, "mask": mask}
+    out = {"depth": depth, "mask": mask, "normals": normals}
     if t < cam.last:
         flow, fv = seq.flow3d(cam, t), seq.flowvalid(cam, t)
         fpath = str(LAYERS["flow3d"].path(seq.path, cam.id, t))
@@ -227,6 +241,10 @@ def check_flow_pair(seq, cam: Camera, t: int, cur: dict, nxt: dict, rgb: np.ndar
     uvp, zp = project_points(probe_pts, cam.K(t + 1), cam.w2c(t + 1))
     ok = (zp > 0) & (uvp[:, 0] >= 0) & (uvp[:, 0] < cam.width) & (uvp[:, 1] >= 0) & (uvp[:, 1] < cam.height)
     ok &= np.linalg.norm(uvp - uv, axis=1) > 1.0  # the probe must actually move the sample
+    ok &= np.all(ids == mask[dyn][:, None], axis=1)  # interior at t+1: bilinear sampling stays on the car
+    n_now = cur["normals"][dyn].astype(np.float64)
+    n_next = _nearest(nxt["normals"], uv).astype(np.float64)
+    ok &= np.sum(n_now * n_next, axis=1) > PHOTO_NORMAL_COS
     if np.count_nonzero(ok) == 0:
         return
     src = rgb[dyn][ok].astype(np.float64)
