@@ -29,6 +29,9 @@ class Settings(BaseSettings):
     archive_max_member_bytes: int = 256 * MiB
     archive_max_total_bytes: int = 16 * GiB
     archive_max_ratio: float = 200.0  # zip: uncompressed / compressed per member
+    # a client that stops or trickles ties up a coroutine and a temp file: abort with 408
+    upload_idle_timeout_s: float = Field(60.0, gt=0, description="abort an upload after this long without body bytes")
+    upload_max_seconds: float = Field(3600.0, gt=0, description="the whole upload body must arrive within this")
 
     # --- quotas
     daily_quota: int = 5  # per team per UTC day; platform failures do not count
@@ -48,6 +51,10 @@ class Settings(BaseSettings):
     uploaded_grace_s: float = 60.0  # a row still `uploaded` after this long was left by a crashed request
     poll_interval_s: float = 1.0  # in-process/DB-polling workers: idle poll period
     scoring_delay_s: float = 0.0  # artificial pause before scoring (tests/benchmarks of failure paths)
+
+    # --- retention
+    retention_days: float = Field(30.0, ge=0, description="delete the files of submissions ended longer ago than "
+                                                          "this (rows and results stay); 0 = keep forever")
 
     # --- auth
     token_pepper: str = ""  # optional HMAC key for token hashes; empty = plain SHA-256

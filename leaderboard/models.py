@@ -123,6 +123,8 @@ class Submission(Base):
     enqueued_at: Mapped[dt.datetime | None] = mapped_column(nullable=True)  # last hand-off to a broker
     started_at: Mapped[dt.datetime | None] = mapped_column(nullable=True)
     finished_at: Mapped[dt.datetime | None] = mapped_column(nullable=True)
+    # set when retention deleted the extracted files and the archive; the row and results stay
+    files_purged_at: Mapped[dt.datetime | None] = mapped_column(nullable=True)
     team: Mapped[Team] = relationship()
     phase: Mapped[Phase] = relationship()
     results: Mapped[list[Result]] = relationship(back_populates="submission", order_by="Result.id")

@@ -30,6 +30,8 @@ class SubmissionOut(BaseModel):
     queued_at: dt.datetime | None = None
     started_at: dt.datetime | None = None
     finished_at: dt.datetime | None = None
+    files_purged_at: dt.datetime | None = Field(None, description="when retention deleted the files (renders); "
+                                                                  "scores are kept")
 
 
 class SubmissionList(BaseModel):

@@ -16,6 +16,7 @@ from leaderboard.services import tokens
 from leaderboard.services.board import PAPER, SCORED_HERE, board_stamp, rows_for_phase
 from leaderboard.services.plots import frame_curves, svg_polyline_plot
 from leaderboard.services.results import COLUMNS, sequence_metrics
+from leaderboard.services.retention import purged_message
 from leaderboard.services.submissions import latest_result
 
 router = APIRouter(include_in_schema=False)
@@ -126,14 +127,15 @@ def submission_page(request: Request, sub_id: str, team: Team | None = Depends(o
     curves = frame_curves(res.details) if res and res.details else {}
     plot = svg_polyline_plot(curves) if curves else ""
     frames: list[tuple[str, str, int]] = []
-    if sub.phase.public_gt:
+    purged = purged_message(sub.files_purged_at) if sub.files_purged_at else None
+    if sub.phase.public_gt and not purged:
         root = request.app.state.settings.sandbox_dir / sub.id
         for p in sorted(root.glob("*/*/*.png"))[:2000]:
             if p.stem.isdigit():
                 frames.append((p.parent.parent.name, p.parent.name, int(p.stem)))
     return _render(request, "submission.html", team=team, sub=sub, result=res, columns=COLUMNS,
                    sequences=sequence_metrics(res.summary) if res else {}, plot=plot, frames=frames,
-                   all_results=list(sub.results))
+                   all_results=list(sub.results), purged=purged)
 
 
 @router.get("/submissions/{sub_id}/frame")
@@ -147,6 +149,8 @@ def submission_frame(request: Request, sub_id: str, seq: str = Query(..., max_le
         raise HTTPException(404, "no such frame")
     if not sub.phase.public_gt:
         raise HTTPException(404, "frames of hidden-GT phases are not viewable")
+    if sub.files_purged_at is not None:  # gone for good, by policy: 410, not a missing-frame 404
+        raise HTTPException(410, purged_message(sub.files_purged_at))
     settings, phases = request.app.state.settings, request.app.state.phases
     render = Path(settings.sandbox_dir) / sub.id / seq / cam / f"{frame:06d}.png"
     spec = phases.get(sub.phase.name)

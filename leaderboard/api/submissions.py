@@ -41,7 +41,7 @@ def submission_out(sub: Submission) -> SubmissionOut:
         metric_version=res.metric_version if res else None, sha256=sub.sha256, size_bytes=sub.size_bytes,
         method_name=sub.method_name, failure_kind=sub.failure_kind, counts_quota=sub.counts_quota,
         attempts=sub.attempts, created_at=sub.created_at, queued_at=sub.queued_at, started_at=sub.started_at,
-        finished_at=sub.finished_at,
+        finished_at=sub.finished_at, files_purged_at=sub.files_purged_at,
     )
 
 
@@ -54,7 +54,7 @@ def build_router(max_body_size: int) -> APIRouter:
 
     @router.post("", status_code=202, response_model=SubmissionCreated, openapi_extra=UPLOAD_OPENAPI,
                  max_body_size=max_body_size,
-                 responses={401: {}, 404: {}, 409: {}, 413: {}, 415: {}, 422: {}, 429: {}})
+                 responses={401: {}, 404: {}, 408: {}, 409: {}, 413: {}, 415: {}, 422: {}, 429: {}})
     async def create_submission(
         request: Request,
         phase: str | None = Query(None, max_length=64, description="phase name; default: the server's default"),
@@ -82,9 +82,13 @@ def build_router(max_body_size: int) -> APIRouter:
         phase_id = await run_in_threadpool(_phase_and_precheck)
         try:
             staged = await uploads.stage_multipart(request.headers.get("content-type"), request.stream(),
-                                                   settings.uploads_dir)
+                                                   settings.uploads_dir,
+                                                   idle_timeout_s=settings.upload_idle_timeout_s,
+                                                   max_seconds=settings.upload_max_seconds)
         except uploads.UploadError as err:
-            raise HTTPException(err.status, err.detail) from None
+            # 408: the rest of the body may still come; close the connection rather than read it
+            headers = {"Connection": "close"} if err.status == 408 else None
+            raise HTTPException(err.status, err.detail, headers=headers) from None
         sub_id = subs.new_submission_id()
         try:
             return await run_in_threadpool(_accept, app, team, phase_id, staged, sub_id, idempotency_key)

@@ -9,9 +9,11 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import secrets
 import shutil
+import time
 from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -100,8 +102,13 @@ class _Collector:
         self.ended = True
 
 
-async def stage_multipart(content_type: str | None, body: AsyncIterator[bytes], uploads_dir: Path) -> Staged:
-    """Stream the request body into ``uploads_dir/.incoming-*``; returns path, sha256 and size."""
+async def stage_multipart(content_type: str | None, body: AsyncIterator[bytes], uploads_dir: Path, *,
+                          idle_timeout_s: float | None = None, max_seconds: float | None = None) -> Staged:
+    """Stream the request body into ``uploads_dir/.incoming-*``; returns path, sha256 and size.
+
+    UploadError(408) when no body bytes arrive for ``idle_timeout_s`` or the whole body has not
+    arrived ``max_seconds`` after the call (None: no limit); the partial file is deleted.
+    """
     ctype, opts = parse_options_header(content_type or "")
     if ctype != b"multipart/form-data" or not opts.get(b"boundary"):
         raise UploadError(415, "expected a multipart/form-data body with the archive in field 'file'")
@@ -114,8 +121,9 @@ async def stage_multipart(content_type: str | None, body: AsyncIterator[bytes], 
     path = uploads_dir / f".incoming-{secrets.token_hex(8)}"
     digest, size = hashlib.sha256(), 0
     fh = await anyio.to_thread.run_sync(open, path, "xb")
+    chunks = _timed(body, idle_timeout_s, max_seconds)
     try:
-        async for chunk in body:
+        async for chunk in chunks:
             try:
                 parser.write(chunk)
             except UploadError:
@@ -143,6 +151,29 @@ async def stage_multipart(content_type: str | None, body: AsyncIterator[bytes], 
         fh.close()
         path.unlink(missing_ok=True)
         raise
+    finally:
+        await chunks.aclose()
+
+
+async def _timed(body: AsyncIterator[bytes], idle_s: float | None, total_s: float | None) -> AsyncIterator[bytes]:
+    """``body``'s chunks; UploadError(408) when the next one takes longer than ``idle_s`` or the
+    stream is not done within ``total_s`` of the first call (a stalled or trickling client would
+    otherwise hold its request, a coroutine and a temp file forever)."""
+    deadline = None if total_s is None else time.monotonic() + total_s
+    it = aiter(body)
+    while True:
+        remaining = None if deadline is None else deadline - time.monotonic()
+        wait = min(w for w in (idle_s, remaining, math.inf) if w is not None)
+        try:
+            with anyio.fail_after(max(wait, 0.0)):
+                chunk = await anext(it)
+        except StopAsyncIteration:
+            return
+        except TimeoutError:
+            if remaining is not None and (idle_s is None or remaining <= idle_s):
+                raise UploadError(408, f"upload too slow: the whole body must arrive within {total_s:g} s") from None
+            raise UploadError(408, f"upload stalled: no data for {idle_s:g} s") from None
+        yield chunk
 
 
 def _bound(col: _Collector) -> dict:
@@ -213,8 +244,6 @@ def remove_stale_staging(settings: Settings, max_age_s: float = 3600.0) -> list[
     """Delete half-received uploads and half-extracted sandboxes left by a crashed server.
 
     Age-based, so it is safe while other servers sharing the data directory are mid-upload."""
-    import time
-
     cutoff = time.time() - max_age_s
     removed: list[Path] = []
     for pattern, base in ((".incoming-*", Path(settings.uploads_dir)), (".x-*", Path(settings.sandbox_dir))):

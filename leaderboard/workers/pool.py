@@ -3,6 +3,9 @@
 The database is the queue: each thread claims the oldest ``queued`` row with a compare-and-set
 update, so any number of pools in any number of processes can share one database. ``notify()``
 only shortens the idle wait after an upload; nothing is lost if a notification is.
+
+The sweeper also applies retention (``services.retention``): Celery workers run no sweeper, the
+``serve`` process beside them does.
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ from collections.abc import Callable
 from sqlalchemy.orm import Session, sessionmaker
 
 from leaderboard.config import Settings
-from leaderboard.services import scoring
+from leaderboard.services import retention, scoring
 from leaderboard.services import submissions as subs
 from leaderboard.services.phases import PhaseSpec
 
@@ -92,11 +95,22 @@ class ScoringPool:
         from leaderboard.services.uploads import remove_stale_staging
 
         remove_stale_staging(self.settings)
+        self.purge_expired()
         if rep.requeued or rep.promoted:
             self.notify()
         for name in ("requeued", "failed", "promoted"):
             if getattr(rep, name):
                 log.warning("sweeper %s: %s", name, getattr(rep, name))
+        return rep
+
+    def purge_expired(self, batch: int = 100) -> retention.PurgeReport:
+        """Retention: files of submissions ended over ``retention_days`` ago; a batch per sweep keeps
+        each sweep short, the next one continues."""
+        with self.factory() as s:
+            rep = retention.purge(s, self.settings, limit=batch)
+        if rep.items:
+            log.info("retention purged the files of %d submission(s), %d bytes: %s", rep.count, rep.bytes,
+                     [p.id for p in rep.items])
         return rep
 
     def _sweep_loop(self) -> None:

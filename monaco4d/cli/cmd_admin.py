@@ -1,4 +1,4 @@
-"""``monaco4d admin``: teams, tokens, reference (paper) rows, re-scoring with a new metric version."""
+"""``monaco4d admin``: teams, tokens, reference (paper) rows, re-scoring with a new metric version, retention."""
 
 from __future__ import annotations
 
@@ -25,6 +25,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                               "metric version (old results are kept)"))
     p.add_argument("--phase", required=True)
     p.add_argument("--broker", metavar="URL", help="also send the jobs to Celery workers on this broker")
+    p = common(sub.add_parser("purge", help="delete the files of submissions that ended more than DAYS ago "
+                                            "(rows, results and scores stay)"))
+    p.add_argument("--older-than", type=float, default=None, metavar="DAYS",
+                   help="age in days (default: the retention_days setting, 30; MONACO4D_LB_RETENTION_DAYS)")
+    p.add_argument("--dry-run", action="store_true", help="only print what would be removed")
     p = common(sub.add_parser("add-reference", help='add a "reported in paper" row from a summary JSON'))
     p.add_argument("--phase", required=True)
     p.add_argument("--method", required=True)
@@ -86,18 +91,39 @@ def run(args: argparse.Namespace) -> int:
                 print(f"{team.name}\tquota {used}/{quotas.limit_for(team, settings.daily_quota)}\t"
                       f"tokens {' '.join(prefixes) or '-'}")
     elif cmd == "rescore":
-        from leaderboard.services.rescore import requeue_for_rescore
+        from leaderboard.services.rescore import purged_lacking, requeue_for_rescore
 
         with factory() as s:
             if s.scalar(select(Phase).where(Phase.name == args.phase)) is None:
                 raise Monaco4DError(f"no phase named {args.phase!r}")
             ids = requeue_for_rescore(s, args.phase)
+            skipped = purged_lacking(s, args.phase)
         if ids and settings.broker_url:
             from leaderboard.workers.celery_app import CeleryDispatcher
 
             CeleryDispatcher(settings).enqueue(ids)
         print(f"re-queued {len(ids)} submission(s) of phase {args.phase!r} for the current metric version; "
               f"earlier results are kept")
+        if skipped:
+            print(f"skipped {len(skipped)} submission(s) whose files were purged by retention (nothing left to "
+                  f"score; their results stay): " + ", ".join(f"{i} (purged {at:%Y-%m-%d})" for i, at in skipped))
+    elif cmd == "purge":
+        from leaderboard.services.retention import purge
+
+        if args.older_than is not None and not 0 <= args.older_than < 1e6:  # also rejects nan and inf
+            raise Monaco4DError(f"--older-than: must be a number of days >= 0, got {args.older_than:g}")
+        if args.older_than is None and settings.retention_days == 0:
+            print("retention_days is 0 (keep forever): nothing purged; pass --older-than DAYS to purge anyway")
+            return 0
+        days = settings.retention_days if args.older_than is None else args.older_than
+        with factory() as s:
+            rep = purge(s, settings, days, dry_run=args.dry_run)
+        verb = "would purge" if args.dry_run else "purged"
+        for item in rep.items:
+            print(f"{verb} {item.id} (ended {item.ended_at:%Y-%m-%d}): {item.bytes} bytes")
+        print(f"{verb} the files of {rep.count} submission(s) that ended more than {days:g} day(s) ago, "
+              f"{rep.bytes} bytes ({rep.bytes / 2**20:.1f} MiB)" + ("; dry run: nothing was deleted" if args.dry_run
+                                                                   else "; rows, results and scores are kept"))
     elif cmd == "add-reference":
         import json
         from pathlib import Path

@@ -24,7 +24,10 @@ def test_db_upgrade_create_team_submit_rescore(tmp_path, gt_phases, submission_d
     url = f"sqlite:///{tmp_path / 'cli.db'}"
     r = m4d("db", "upgrade", "--db", url)
     assert "at revision" in r.stdout
-    assert m4d("db", "current", "--db", url).stdout.strip() == "0001"
+    from leaderboard.db import head_revision
+
+    assert head_revision() == "0002"  # 0002 adds submissions.files_purged_at (retention)
+    assert m4d("db", "current", "--db", url).stdout.strip() == head_revision()
     r = m4d("admin", "create-team", "gamma", "--db", url)
     token = r.stdout.strip()
     assert token.startswith("m4d_") and len(r.stdout.strip().splitlines()) == 1 and "shown once" in r.stderr
