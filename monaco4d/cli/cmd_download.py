@@ -81,9 +81,12 @@ def run(args: argparse.Namespace) -> int:
     if not args.root:
         raise Monaco4DError("--root is required to download")
     report = download(args.splits, Path(args.root), mirrors, args.components, args.modalities, opts)
+    for name in report.removed:
+        print(f"{name}: removed (no longer in the release)")
     for name, problem in sorted(report.failed.items()):
         print(f"{name}: {problem}", file=sys.stderr)
     print(f"{args.root}: {len(report.installed)} shard(s) installed, {len(report.skipped)} already present, "
-          f"{len(report.failed)} failed; {report.bytes_fetched / 1e6:.1f} MB fetched; "
+          f"{len(report.removed)} removed, {len(report.failed)} failed; {report.files_removed} obsolete file(s) "
+          f"deleted; {report.bytes_fetched / 1e6:.1f} MB fetched; "
           f"sequences: {', '.join(report.sequences) or 'none'}")
     return 1 if report.failed else 0

@@ -13,7 +13,12 @@ Pipeline per shard (shards run in parallel on a thread pool sharing one httpx cl
    (atomically) to its final name;
 4. *extract* with :func:`monaco4d.archive.safe_extract` into a private staging directory, check the
    members against the shard's own hash list (set and sha256 of every file), then move the files
-   into ROOT and record the shard as installed. A failing shard leaves nothing in ROOT.
+   into ROOT and record the shard as installed. A failing shard leaves nothing in ROOT;
+5. *clean up*, after all shards, for each selected split none of whose shards failed: the paths
+   an earlier release of a re-installed shard owned (its record and hash list) and the new one
+   does not have (kept as ``obsolete`` in its record until then), and the shards recorded for the
+   split that the manifest no longer lists (within the component/modality selection), with their
+   records. Only paths an install record owns are deleted, never one another record owns.
 
 After all shards, ``ROOT/monaco4d.json`` is rebuilt by merging the sequences already listed there
 with the splits whose metadata is now installed, so several ``download`` runs into one root
@@ -28,6 +33,7 @@ import hashlib
 import json
 import os
 import shutil
+import stat
 import threading
 import time
 from collections.abc import Callable, Iterable
@@ -40,12 +46,14 @@ from monaco4d.archive import ArchiveLimits, ArchiveWriteError, UnsafeArchiveErro
 from monaco4d.errors import FormatError, Monaco4DError
 from monaco4d.schema import LAYERS, ROOT_INDEX, SEQUENCE_FILE, load_root_index, write_json
 from monaco4d.splits.manifest import (
+    HASH_DIR,
     MANIFEST_FILE,
     META,
     STATE_DIR,
     TEST_GT,
     Manifest,
     Shard,
+    is_safe_relpath,
     parse_hash_list,
     parse_manifest,
     sha256_file,
@@ -87,6 +95,8 @@ class DownloadReport:
     installed: list[str] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)
     failed: dict[str, str] = field(default_factory=dict)  # shard name -> one-line problem
+    removed: list[str] = field(default_factory=list)  # recorded shards the release no longer lists, deleted
+    files_removed: int = 0  # dataset files deleted because their shard's new release (or no release) has them
     fetched: dict[str, int] = field(default_factory=dict)  # shard name -> bytes received over HTTP
     sequences: list[str] = field(default_factory=list)  # the root index after the run
 
@@ -167,14 +177,38 @@ def _http_problem(err: Exception) -> str:
 # ------------------------------------------------------------------------------- selection
 
 
-def select_shards(manifest: Manifest, splits: list[str], components: Iterable[str] | None = None,
-                  modalities: Iterable[str] | None = None) -> list[Shard]:
-    """Shards for the requested splits (ids or glob patterns, ``all``), components and modalities.
+@dataclass(frozen=True)
+class Selection:
+    """What one ``download`` run asks for: splits, components/layers and modalities.
 
-    ``meta`` is always included. Layer names select the train/init cameras' layers; ``test-gt``
-    adds the test cameras' files of the selected layers (of every layer when no layer is named).
-    ``components=None`` selects everything the manifest has.
+    Applied to the manifest's shards (:func:`select_shards`) and to the install records of the root,
+    so a shard recorded there counts as "asked for again" exactly when the manifest's would.
     """
+
+    splits: tuple[str, ...]
+    components: frozenset[str] | None  # None: everything the manifest has
+    modalities: frozenset[str] | None  # None: every modality
+    test_gt_offered: bool = True  # False when the mirror withholds test GT: absence then says nothing
+
+    def wants(self, split: str, component: str, layer: str | None, modality: str | None) -> bool:
+        if split not in self.splits:
+            return False
+        if self.modalities is not None and modality is not None and modality not in self.modalities:
+            return False
+        comps = self.components
+        if component == META:
+            return True
+        if component == TEST_GT:
+            if not self.test_gt_offered:
+                return False
+            layers = set() if comps is None else comps & set(LAYERS)
+            return comps is None or (TEST_GT in comps and (not layers or layer in layers))
+        return comps is None or component in comps
+
+
+def parse_selection(manifest: Manifest, splits: list[str], components: Iterable[str] | None = None,
+                    modalities: Iterable[str] | None = None) -> Selection:
+    """Resolve split ids / glob patterns / ``all`` and check component and modality names."""
     names = list(manifest.splits)
     chosen: list[str] = []
     for pat in splits:
@@ -190,7 +224,6 @@ def select_shards(manifest: Manifest, splits: list[str], components: Iterable[st
             raise Monaco4DError(f"unknown component {', '.join(unknown)} (choose from {', '.join(COMPONENTS)})")
         if TEST_GT in comps and manifest.test_gt == "withheld":
             raise Monaco4DError("test-gt: this mirror withholds the test cameras' ground truth")
-    layers = set() if comps is None else comps & set(LAYERS)
     mods: set[str] | None = None
     if modalities is not None:
         from monaco4d.cameras import MODALITIES
@@ -199,20 +232,22 @@ def select_shards(manifest: Manifest, splits: list[str], components: Iterable[st
         bad = sorted(mods - set(MODALITIES))
         if bad:
             raise Monaco4DError(f"unknown modality {', '.join(bad)} (choose from {', '.join(MODALITIES)})")
-    out = []
-    for s in manifest.shards:
-        if s.split not in chosen:
-            continue
-        if mods is not None and s.modality is not None and s.modality not in mods:
-            continue
-        if s.component == META or comps is None:
-            out.append(s)
-        elif s.component == TEST_GT:
-            if TEST_GT in comps and (not layers or s.layer in layers):
-                out.append(s)
-        elif s.component in comps:
-            out.append(s)
-    order = {n: i for i, n in enumerate(chosen)}
+    return Selection(tuple(chosen), None if comps is None else frozenset(comps),
+                     None if mods is None else frozenset(mods), manifest.test_gt != "withheld")
+
+
+def select_shards(manifest: Manifest, splits: list[str] | Selection, components: Iterable[str] | None = None,
+                  modalities: Iterable[str] | None = None) -> list[Shard]:
+    """Shards for the requested splits (ids or glob patterns, ``all``), components and modalities.
+
+    ``meta`` is always included. Layer names select the train/init cameras' layers; ``test-gt``
+    adds the test cameras' files of the selected layers (of every layer when no layer is named).
+    ``components=None`` selects everything the manifest has. ``splits`` may be a parsed
+    :class:`Selection` instead (``components``/``modalities`` are then ignored).
+    """
+    sel = splits if isinstance(splits, Selection) else parse_selection(manifest, splits, components, modalities)
+    out = [s for s in manifest.shards if sel.wants(s.split, s.component, s.layer, s.modality)]
+    order = {n: i for i, n in enumerate(sel.splits)}
     out.sort(key=lambda s: (order[s.split], s.component != META))  # meta first: index can be rebuilt early
     return out
 
@@ -221,7 +256,11 @@ def select_shards(manifest: Manifest, splits: list[str], components: Iterable[st
 
 
 class _State:
-    """``ROOT/.monaco4d``: downloads, staging, installed.json; one lock for the records."""
+    """``ROOT/.monaco4d``: downloads, staging, installed.json; one lock for the records.
+
+    The records also say which paths each installed shard *owns*: the only paths a later release
+    update may delete (never a file no record names, so users' own files in a split survive).
+    """
 
     def __init__(self, root: Path):
         self.root = root
@@ -230,6 +269,7 @@ class _State:
         self.staging = self.dir / "staging"
         self.lock = threading.Lock()
         self.installed: dict[str, dict] = {}
+        self.files_removed = 0
         path = self.dir / INSTALLED_FILE
         if path.exists():
             try:
@@ -265,11 +305,128 @@ class _State:
                 return False
         return True
 
-    def record(self, shard: Shard, files: dict[str, list[int]]) -> None:
+    def owned(self, name: str) -> set[str]:
+        """Paths the record of shard ``name`` owns: its files, its hash list and that list's entries.
+
+        Call before installing a new release of the shard: the new hash list replaces the old one.
+        """
         with self.lock:
+            rec = self.installed.get(name)
+        if not isinstance(rec, dict):
+            return set()
+        paths = set(rec["files"]) if isinstance(rec.get("files"), dict) else set()
+        hl = rec.get("hash_list")
+        if isinstance(hl, str) and is_safe_relpath(hl):
+            paths.add(hl)
+            try:
+                paths |= set(parse_hash_list(hl, (self.root / hl).read_bytes()))
+            except (OSError, Monaco4DError):
+                pass  # gone or unreadable: the record's file list still says what it owned
+        return paths
+
+    def record(self, shard: Shard, files: dict[str, list[int]], previous: set[str] | None = None) -> None:
+        """Record ``shard`` as installed; what its earlier record owned and it does not is kept as pending.
+
+        The pending paths (``obsolete``, saved with the record so a crash cannot orphan them) are
+        deleted by :meth:`finish` once every shard of the run is in place: a file this shard gave
+        up may have moved to another shard of the new release.
+        """
+        with self.lock:
+            old = self.installed.get(shard.name)
+            pending = set(old.get("obsolete") or []) if isinstance(old, dict) else set()
+            obsolete = sorted(p for p in (pending | (previous or set())) - set(files) if isinstance(p, str))
             self.installed[shard.name] = {"sha256": shard.sha256, "split": shard.split, "component": shard.component,
-                                          "hash_list": shard.hash_list, "files": files}
+                                          "layer": shard.layer, "modality": shard.modality,
+                                          "hash_list": shard.hash_list, "files": files,
+                                          **({"obsolete": obsolete} if obsolete else {})}
             self.save()
+
+    def finish(self, manifest: Manifest, selection: Selection, failed_splits: set[str],
+               before: dict[str, tuple[str | None, str | None]]) -> tuple[list[str], dict[str, str]]:
+        """Clean up after the run for the selected splits where no shard failed.
+
+        Deletes the pending ``obsolete`` paths of their records, then the shards recorded for them
+        that ``manifest`` no longer lists and whose component, layer and modality are within
+        ``selection`` (taken from the record or, for records of older toolkits, from ``before``,
+        the previous manifest copy: name -> (layer, modality); records known by neither are kept).
+        A split with a failed shard is left alone: that shard may be the new home of the files.
+        Returns (removed shard names, {shard name: problem}).
+        """
+        listed = {s.name for s in manifest.shards}
+        removed: list[str] = []
+        problems: dict[str, str] = {}
+        for name in sorted(self.installed):
+            rec = self.installed[name]
+            split = rec.get("split") if isinstance(rec, dict) else None
+            if not isinstance(split, str) or not name.startswith(split + "/") or split not in selection.splits \
+                    or split in failed_splits:
+                continue
+            try:
+                if rec.get("obsolete"):
+                    with self.lock:
+                        self._remove_owned(split, set(rec["obsolete"]))
+                        del rec["obsolete"]
+                        self.save()
+                if name in listed:
+                    continue
+                if "modality" in rec and "layer" in rec:
+                    layer, modality = rec["layer"], rec["modality"]
+                elif name in before:
+                    layer, modality = before[name]
+                else:
+                    continue
+                if not selection.wants(split, str(rec.get("component")), layer, modality):
+                    continue
+                paths = self.owned(name)
+                with self.lock:
+                    self._remove_owned(split, paths, exclude=name)
+                    del self.installed[name]
+                    self.save()
+                removed.append(name)
+            except Monaco4DError as err:
+                problems[name] = str(err)
+        return removed, problems
+
+    def _remove_owned(self, split: str, paths: set[str], exclude: str | None = None) -> None:
+        """Delete ``paths`` of ``split`` unless a record other than ``exclude`` owns them.
+
+        Only paths below ``<split>/`` and hash lists below ``.monaco4d/hashes/<split>/`` qualify.
+        """
+        keep: set[str] = set()
+        for name, rec in self.installed.items():
+            if name != exclude and isinstance(rec, dict) and isinstance(rec.get("files"), dict):
+                keep.update(rec["files"])
+        for rel in sorted(p for p in paths - keep if isinstance(p, str) and is_safe_relpath(p)):
+            if rel.startswith(split + "/"):
+                if self._unlink_below(rel, split):
+                    self.files_removed += 1
+            elif rel.startswith(f"{HASH_DIR}/{split}/") and rel.endswith(".sha256"):
+                self._unlink_below(rel, HASH_DIR)
+
+    def _unlink_below(self, rel: str, base: str) -> bool:
+        """Delete the file ``ROOT/rel`` if reached without leaving ``ROOT/base``; prune emptied dirs up to it."""
+        top = self.root / base
+        path = self.root / rel
+        real_top = os.path.join(os.path.realpath(self.root), base)
+        real_parent = os.path.realpath(path.parent)
+        if real_parent != real_top and not real_parent.startswith(real_top + os.sep):
+            return False  # a symlinked directory leads elsewhere: not the shard's to touch
+        try:
+            if stat.S_ISDIR(os.lstat(path).st_mode):
+                return False
+            os.unlink(path)
+        except FileNotFoundError:
+            return False
+        except OSError as err:
+            raise Monaco4DError(f"{path}: cannot remove (left by an earlier release): {err.strerror or err}") from None
+        parent = path.parent
+        while parent != top and top in parent.parents:
+            try:
+                parent.rmdir()  # only succeeds when empty: users' files keep their directory
+            except OSError:
+                break
+            parent = parent.parent
+        return True
 
 
 def _lock_root(state_dir: Path):
@@ -515,11 +672,11 @@ def download(splits: list[str], root: Path, mirrors: list[str], components: Iter
     client = client or make_client(opts)
     try:
         manifest, answered = fetch_manifest(client, mirrors, opts)
-        shards = select_shards(manifest, splits, components, modalities)
+        selection = parse_selection(manifest, splits, components, modalities)
         root.mkdir(parents=True, exist_ok=True)
         lock = _lock_root(root / STATE_DIR)
         try:
-            return _run(client, manifest, [answered] + [m for m in mirrors if m != answered], shards, root, opts)
+            return _run(client, manifest, [answered] + [m for m in mirrors if m != answered], selection, root, opts)
         finally:
             lock.close()
     finally:
@@ -527,12 +684,23 @@ def download(splits: list[str], root: Path, mirrors: list[str], components: Iter
             client.close()
 
 
-def _run(client, manifest: Manifest, mirrors: list[str], shards: list[Shard], root: Path,
+def _previous_shard_keys(path: Path) -> dict[str, tuple[str | None, str | None]]:
+    """Shard name -> (layer, modality) from the manifest copy of the previous run ({} if none/unreadable)."""
+    try:
+        return {s.name: (s.layer, s.modality)
+                for s in parse_manifest(path, json.loads(path.read_text(encoding="utf-8"))).shards}
+    except (OSError, ValueError, Monaco4DError):
+        return {}
+
+
+def _run(client, manifest: Manifest, mirrors: list[str], selection: Selection, root: Path,
          opts: DownloadOptions) -> DownloadReport:
     from tqdm import tqdm
 
     state = _State(root)
+    shards = select_shards(manifest, selection)
     shutil.rmtree(state.staging, ignore_errors=True)  # left by a crashed run; we hold the root's lock
+    before = _previous_shard_keys(state.dir / MANIFEST_FILE)  # for records written by older toolkits
     write_json(state.dir / MANIFEST_FILE, manifest.to_json())  # a copy for `verify` and later runs
     report = DownloadReport()
     todo = []
@@ -559,12 +727,13 @@ def _run(client, manifest: Manifest, mirrors: list[str], shards: list[Shard], ro
         try:
             archive, n = fetcher.fetch(shard, bar)
             report.fetched[shard.name] = report.fetched.get(shard.name, 0) + n
+            previous = state.owned(shard.name)  # an earlier release's paths, read before its hash list is replaced
             try:
                 files = install_shard(archive, shard, state)
             except UnsafeArchiveError:
                 archive.unlink(missing_ok=True)  # verified yet unsafe: the mirror's file itself is bad
                 raise
-            state.record(shard, files)
+            state.record(shard, files, previous)  # what it no longer has is deleted after the run
             if not opts.keep_archives:
                 archive.unlink(missing_ok=True)
             report.installed.append(shard.name)
@@ -611,6 +780,10 @@ def _run(client, manifest: Manifest, mirrors: list[str], shards: list[Shard], ro
         report.sequences = rebuild_root_index(root, manifest)
     if fatal:
         raise fatal[0]
+    failed_splits = {name.split("/", 1)[0] for name in report.failed}
+    report.removed, problems = state.finish(manifest, selection, failed_splits, before)
+    report.failed.update(problems)
+    report.files_removed = state.files_removed
     return report
 
 

@@ -3,9 +3,15 @@
 Every shard ships ``.monaco4d/hashes/<shard>.sha256``; ``download`` installs it beside the content
 and records each shard (with file sizes) in ``.monaco4d/installed.json``. Verification checks:
 
-- every file of every hash list exists and its sha256 matches (``missing`` / ``corrupt``);
+- every file of every recorded hash list exists and its sha256 matches (``missing`` / ``corrupt``);
 - hash lists that an install record names still exist;
+- every hash list under ``.monaco4d/hashes`` is named by an install record: one that is not is
+  *stale* (left by a shard that is no longer installed) and reported, its entries not checked;
+  without any ``installed.json`` (shards extracted by hand) every hash list counts;
 - ``monaco4d.json`` lists exactly the sequences whose metadata is installed.
+
+Files under a split directory that no hash list names are *not* reported: users may keep their
+own files there, and ``download`` never deletes a path that no install record owns.
 """
 
 from __future__ import annotations
@@ -30,14 +36,17 @@ class VerifyResult:
         return [f"{p}: {why}" for p, why in self.problems]
 
 
-def _installed_records(root: Path) -> dict[str, dict]:
+def _installed_records(root: Path) -> tuple[dict[str, dict] | None, str | None]:
+    """(shard records of ``installed.json`` or None when there is none or it is unreadable, problem)."""
     path = root / STATE_DIR / "installed.json"
     if not path.exists():
-        return {}
+        return None, None
     try:
-        return dict(json.loads(path.read_text(encoding="utf-8")).get("shards", {}))
-    except (OSError, ValueError, AttributeError):
-        return {}
+        return dict(json.loads(path.read_text(encoding="utf-8")).get("shards", {})), None
+    except OSError as err:
+        return None, f"cannot read: {err.strerror or err}"
+    except (ValueError, AttributeError, TypeError):
+        return None, "unreadable install records (the next download re-installs every shard)"
 
 
 def verify_root(root: Path, workers: int = 2, progress: bool = True) -> VerifyResult:
@@ -47,20 +56,29 @@ def verify_root(root: Path, workers: int = 2, progress: bool = True) -> VerifyRe
         raise Monaco4DError(f"{root}: not a directory")
     hash_dir = root / HASH_DIR
     lists = sorted(hash_dir.rglob("*.sha256")) if hash_dir.is_dir() else []
-    records = _installed_records(root)
+    recorded, unreadable = _installed_records(root)
+    records = recorded or {}
     if not lists and not records:
         raise Monaco4DError(f"{root}: no hash lists under {HASH_DIR}/ (was this root installed by monaco4d download?)")
     res = VerifyResult()
+    if unreadable:  # then every hash list counts, as in a root extracted by hand
+        res.problems.append((str(root / STATE_DIR / "installed.json"), unreadable))
     expected: dict[str, str] = {}
     sizes: dict[str, int] = {}
     for rec in records.values():
+        if not isinstance(rec, dict):
+            continue
         hl = rec.get("hash_list")
         if isinstance(hl, str) and not (root / hl).is_file():
             res.problems.append((str(root / hl), "missing (hash list of an installed shard)"))
         for rel, stamp in (rec.get("files") or {}).items():
             if isinstance(stamp, list) and stamp and isinstance(stamp[0], int):
                 sizes[rel] = stamp[0]
+    named = {rec.get("hash_list") for rec in records.values() if isinstance(rec, dict)}
     for hl in lists:
+        if recorded is not None and hl.relative_to(root).as_posix() not in named:
+            res.problems.append((str(hl), "stale hash list (not in installed.json)"))
+            continue
         try:
             entries = parse_hash_list(hl, hl.read_bytes())
         except Monaco4DError as err:
