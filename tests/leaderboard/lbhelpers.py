@@ -1,7 +1,6 @@
 """Helpers of the leaderboard tests: GT roots, submissions, archives, live servers.
 
-The GT is the project's synthetic ``tiny`` dataset where the generator is available, else a small
-hand-made root written with monaco4d.io + monaco4d.schema (rgb + mask: all evaluation needs).
+The GT is the tests' small hand-made root (``tests/gt_fixtures.py``: rgb + mask, all evaluation needs).
 """
 
 from __future__ import annotations
@@ -24,35 +23,11 @@ W, H, T = 64, 48, 4
 
 
 def make_gt_root(root: Path, seed: int = 0) -> Path:
-    """One sequence: one train and two test trackside cameras, T frames, a moving "car" (instance 1)."""
-    from monaco4d import io
-    from monaco4d.cameras import Camera, intrinsics_from_hfov, look_at
-    from monaco4d.schema import Instance, SequenceMeta, cameras_to_json, write_json
+    """The tests' one hand-made GT root (``tests/gt_fixtures.py``) under this module's sequence id:
+    one train and two test trackside cameras (one from frame 1), an init camera, a moving "car"."""
+    from gt_fixtures import make_gt_root as write_root
 
-    root = Path(root)
-    seq_dir = root / SEQ
-    K = intrinsics_from_hfov(60.0, W, H)
-    cams = [Camera(cid, "trackside", split, W, H, np.repeat(K[None], T, 0),
-                   np.repeat(look_at([x, -10, 2], [x, 0, 2])[None], T, 0), 0, T - 1)
-            for cid, split, x in (("ts_train", "train", 0.0), ("ts_test_a", "test", 3.0), ("ts_test_b", "test", 6.0))]
-    meta = SequenceMeta(SEQ, "toy", "v1", "day", 25.0, T, [Instance(1, "car_1", "car")],
-                        provenance={"generator": "tests.leaderboard", "seed": seed})
-    write_json(root / "monaco4d.json", {"format": "monaco4d", "version": "1.0", "sequences": [SEQ]})
-    write_json(seq_dir / "sequence.json", meta.to_json())
-    write_json(seq_dir / "cameras.json", cameras_to_json(cams))
-    rng = np.random.default_rng(seed)
-    for ci, cam in enumerate(cams):
-        bg = (rng.random((H, W, 3)) * 255).astype(np.uint8)
-        for t in range(T):
-            img = bg.copy()
-            mask = np.zeros((H, W), np.uint16)
-            mask[:4] = 65535
-            x0 = 4 + 10 * t + 2 * ci
-            img[20:30, x0:x0 + 12] = 200
-            mask[20:30, x0:x0 + 12] = 1
-            io.write_png(seq_dir / "rgb" / cam.id / f"{t:06d}.png", img)
-            io.write_png(seq_dir / "mask" / cam.id / f"{t:06d}.png", mask)
-    return root
+    return write_root(root, width=W, height=H, frames=T, seed=seed, seq_id=SEQ)
 
 
 def make_submission(gt_root: Path, out: Path, seed: int = 1, noise: float = 6.0, method: str = "noisy-gt",
