@@ -206,6 +206,17 @@ class Selection:
         return comps is None or component in comps
 
 
+def _known(kind: str, values: Iterable[str] | None, allowed: Iterable[str]) -> set[str] | None:
+    """``values`` as a set (None stays None); Monaco4DError naming the unknown ones."""
+    if values is None:
+        return None
+    got, allowed = set(values), list(allowed)
+    unknown = sorted(got - set(allowed))
+    if unknown:
+        raise Monaco4DError(f"unknown {kind} {', '.join(unknown)} (choose from {', '.join(allowed)})")
+    return got
+
+
 def parse_selection(manifest: Manifest, splits: list[str], components: Iterable[str] | None = None,
                     modalities: Iterable[str] | None = None) -> Selection:
     """Resolve split ids / glob patterns / ``all`` and check component and modality names."""
@@ -216,22 +227,12 @@ def parse_selection(manifest: Manifest, splits: list[str], components: Iterable[
         if not hits:
             raise Monaco4DError(f"no split {pat!r} on this mirror (available: {', '.join(names) or 'none'})")
         chosen += [h for h in hits if h not in chosen]
-    comps: set[str] | None = None
-    if components is not None:
-        comps = set(components)
-        unknown = sorted(comps - set(COMPONENTS))
-        if unknown:
-            raise Monaco4DError(f"unknown component {', '.join(unknown)} (choose from {', '.join(COMPONENTS)})")
-        if TEST_GT in comps and manifest.test_gt == "withheld":
-            raise Monaco4DError("test-gt: this mirror withholds the test cameras' ground truth")
-    mods: set[str] | None = None
-    if modalities is not None:
-        from monaco4d.cameras import MODALITIES
+    from monaco4d.cameras import MODALITIES
 
-        mods = set(modalities)
-        bad = sorted(mods - set(MODALITIES))
-        if bad:
-            raise Monaco4DError(f"unknown modality {', '.join(bad)} (choose from {', '.join(MODALITIES)})")
+    comps = _known("component", components, COMPONENTS)
+    if comps is not None and TEST_GT in comps and manifest.test_gt == "withheld":
+        raise Monaco4DError("test-gt: this mirror withholds the test cameras' ground truth")
+    mods = _known("modality", modalities, MODALITIES)
     return Selection(tuple(chosen), None if comps is None else frozenset(comps),
                      None if mods is None else frozenset(mods), manifest.test_gt != "withheld")
 
