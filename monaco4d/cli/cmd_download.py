@@ -9,6 +9,26 @@ def _csv(text: str) -> list[str]:
     return [t for t in text.replace(" ", ",").split(",") if t]
 
 
+def _rate(text: str) -> int:
+    """``--min-speed`` in bytes per second: ``1024``, ``1KB``, ``512KiB``, optionally with ``/s``; 0 disables."""
+    import re
+
+    from monaco4d.errors import Monaco4DError
+    from monaco4d.splits.pack import parse_size
+
+    body = text.strip()
+    body = body[:-2] if body.lower().endswith("/s") else body
+    try:
+        zero = re.fullmatch(r"\s*0+(?:\.0*)?\s*([A-Za-z]*)\s*", body)
+        if zero:  # parse_size only takes positive sizes; still check the unit
+            parse_size("1" + zero.group(1))
+            return 0
+        return parse_size(body)
+    except Monaco4DError:
+        raise Monaco4DError(f"--min-speed {text!r}: not a rate in bytes per second "
+                            f"(examples: 1024, 1KB, 512KiB; 0 disables)") from None
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("splits", nargs="*", metavar="SPLIT",
                    help="split (sequence) ids or glob patterns such as 'fairmont-*-day'; 'all' for every split")
@@ -25,6 +45,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--retries", type=int, default=3, help="rounds over all mirrors per shard (default 3)")
     p.add_argument("--stall-timeout", type=float, default=30.0, help="seconds without data before a mirror "
                    "counts as stalled (default 30)")
+    p.add_argument("--min-speed", default="1024", metavar="RATE",
+                   help="bytes per second a mirror must average over every --stall-timeout window, "
+                        "e.g. 1024, 1KB, 512KiB; slower counts as stalled (default 1024; 0 disables)")
     p.add_argument("--keep-archives", action="store_true", help="keep verified shard archives in ROOT/.monaco4d")
     p.add_argument("--rehash", action="store_true",
                    help="re-hash installed files before skipping them (default: size and mtime unchanged)")
@@ -63,9 +86,10 @@ def run(args: argparse.Namespace) -> int:
         select_shards,
     )
 
+    min_speed = _rate(args.min_speed)
     mirrors = parse_mirrors(args.mirror)
     opts = DownloadOptions(workers=max(1, args.workers), rounds=max(1, args.retries),
-                           stall_timeout=args.stall_timeout, keep_archives=args.keep_archives,
+                           stall_timeout=args.stall_timeout, min_speed=min_speed, keep_archives=args.keep_archives,
                            rehash_existing=args.rehash, check_space=not args.no_space_check, progress=not args.quiet)
     if args.list:
         with make_client(opts) as client:
@@ -83,6 +107,9 @@ def run(args: argparse.Namespace) -> int:
     report = download(args.splits, Path(args.root), mirrors, args.components, args.modalities, opts)
     for name in report.removed:
         print(f"{name}: removed (no longer in the release)")
+    for name in sorted(set(report.retried) - set(report.failed)):
+        tries = report.retried[name]
+        print(f"{name}: installed after {len(tries)} failed attempt(s) (last: {tries[-1]})")
     for name, problem in sorted(report.failed.items()):
         print(f"{name}: {problem}", file=sys.stderr)
     print(f"{args.root}: {len(report.installed)} shard(s) installed, {len(report.skipped)} already present, "

@@ -6,8 +6,10 @@ Pipeline per shard (shards run in parallel on a thread pool sharing one httpx cl
    its files are present with the recorded sizes;
 2. *fetch* into ``ROOT/.monaco4d/downloads/<path>.part``, resuming with ``Range: bytes=N-`` from
    what an earlier, interrupted run left (the existing prefix is hashed locally, never refetched);
-   a read gap longer than ``stall_timeout`` counts as a stall; transport errors, 5xx/429, stalls
-   and truncated bodies are retried on the next mirror, with bounded rounds and exponential backoff;
+   a read gap longer than ``stall_timeout`` counts as a stall, and fewer than ``min_speed`` bytes per
+   second over a window of ``stall_timeout`` seconds as too slow (curl's --speed-limit/--speed-time);
+   transport errors, 5xx/429, stalls, too-slow transfers and truncated bodies are retried on the next
+   mirror, with bounded rounds and exponential backoff, resuming from the bytes already received;
 3. *verify* the sha256 over the whole file against the manifest; a mismatch deletes the part file
    (the next attempt starts from zero on another mirror); only a verified file is renamed
    (atomically) to its final name;
@@ -73,7 +75,7 @@ class _Cancelled(Exception):
 
 
 class _Transient(Exception):
-    """A failure worth retrying on another mirror (transport, 5xx, stall, truncation, bad digest)."""
+    """A failure worth retrying on another mirror (transport, 5xx, stall, too slow, truncation, bad digest)."""
 
 
 @dataclass
@@ -82,7 +84,8 @@ class DownloadOptions:
     rounds: int = 3  # passes over the mirror list per shard before giving up
     backoff: float = 0.5  # seconds before the second round, doubled each further round
     max_backoff: float = 8.0
-    stall_timeout: float = 30.0  # seconds without receiving a byte
+    stall_timeout: float = 30.0  # seconds without receiving a byte; also the window of the min_speed rule
+    min_speed: int = 1024  # bytes per second, averaged over stall_timeout seconds; 0 disables
     connect_timeout: float = 10.0
     keep_archives: bool = False
     rehash_existing: bool = False  # skip installed shards only after re-hashing their files
@@ -98,6 +101,7 @@ class DownloadReport:
     removed: list[str] = field(default_factory=list)  # recorded shards the release no longer lists, deleted
     files_removed: int = 0  # dataset files deleted because their shard's new release (or no release) has them
     fetched: dict[str, int] = field(default_factory=dict)  # shard name -> bytes received over HTTP
+    retried: dict[str, list[str]] = field(default_factory=dict)  # shard name -> `url: problem` per failed attempt
     sequences: list[str] = field(default_factory=list)  # the root index after the run
 
     @property
@@ -449,6 +453,41 @@ def _lock_root(state_dir: Path):
 # ------------------------------------------------------------------------------- fetching
 
 
+class _SpeedWindow:
+    """The minimum-speed rule: ``min_speed`` bytes per second over windows of ``window`` seconds.
+
+    Fed at every chunk (a chunk only arrives when bytes do, so the chunk that closes a window of at
+    least ``window`` seconds is where a trickle is caught; no byte at all is httpx's read timeout).
+    Windows are consecutive, the first starting when the reply's headers arrived.
+    """
+
+    def __init__(self, min_speed: float, window: float, now: float | None = None):
+        self.min_speed, self.window = min_speed, window
+        self.enabled = min_speed > 0 and window > 0
+        self.start = time.monotonic() if now is None else now
+        self.bytes = 0
+
+    def add(self, n: int, now: float | None = None) -> str | None:
+        """Count ``n`` bytes that just arrived; a ``too slow: ...`` problem when the closed window fell short."""
+        if not self.enabled:
+            return None
+        now = time.monotonic() if now is None else now
+        self.bytes += n
+        elapsed = now - self.start
+        if elapsed < self.window:
+            return None
+        if self.bytes < self.min_speed * elapsed:
+            return (f"too slow: {_num(self.bytes / elapsed)} B/s over the last {_num(elapsed)} s "
+                    f"(minimum {_num(self.min_speed)} B/s)")
+        self.start, self.bytes = now, 0
+        return None
+
+
+def _num(x: float) -> str:
+    """``12`` for 12.04, ``0.4`` for 0.42, ``0`` for 0.03: one decimal only below 10, none when it is 0."""
+    return f"{x:.0f}" if x >= 10 else f"{x:.1f}".rstrip("0").rstrip(".")
+
+
 class _Fetcher:
     def __init__(self, client, mirrors: list[str], state: _State, opts: DownloadOptions,
                  cancel: threading.Event, on_bytes: Callable[[int], None]):
@@ -467,8 +506,11 @@ class _Fetcher:
         with self.lock:
             self.mirror_failures[mirror] = 0 if ok else self.mirror_failures[mirror] + 1
 
-    def fetch(self, shard: Shard, bar) -> tuple[Path, int]:
-        """Download ``shard`` to its verified final path. Returns (path, bytes received over HTTP)."""
+    def fetch(self, shard: Shard, bar, problems: list[str] | None = None) -> tuple[Path, int]:
+        """Download ``shard`` to its verified final path. Returns (path, bytes received over HTTP).
+
+        ``problems`` receives one ``url: problem`` line per failed attempt.
+        """
         final = self.state.downloads / shard.path
         part = final.with_name(final.name + ".part")
         if final.exists():
@@ -476,7 +518,7 @@ class _Fetcher:
                 return final, 0
             final.unlink()
         received = 0
-        problems: list[str] = []
+        problems = [] if problems is None else problems
         for r in range(max(1, self.opts.rounds)):
             _sleep_backoff(self.opts, r)
             for mirror in self._ordered_mirrors():
@@ -526,6 +568,7 @@ class _Fetcher:
         received = 0
         try:
             with self.client.stream("GET", url, headers=headers) as resp:
+                speed = _SpeedWindow(self.opts.min_speed, self.opts.stall_timeout)
                 if resp.status_code == 206:
                     crange = resp.headers.get("content-range", "")
                     if not crange.startswith(f"bytes {offset}-"):
@@ -553,6 +596,9 @@ class _Fetcher:
                             received += len(chunk)
                             bar.update(len(chunk))
                             self.on_bytes(len(chunk))
+                            slow = speed.add(len(chunk))
+                            if slow and offset + received < expected:  # the chunk is written: a valid prefix
+                                raise _Transient(f"{slow} after {offset + received} of {expected} bytes")
                 except OSError as err:
                     if err.errno in (errno.ENOSPC, errno.EDQUOT):
                         raise DiskFullError(f"{part}: disk full while downloading (free space and rerun to "
@@ -664,6 +710,8 @@ def download(splits: list[str], root: Path, mirrors: list[str], components: Iter
     selection, an invalid existing ``monaco4d.json``, too little free space, a full disk.
     """
     opts = opts or DownloadOptions()
+    if opts.min_speed < 0:
+        raise Monaco4DError(f"min_speed {opts.min_speed}: must be >= 0 bytes per second (0 disables the rule)")
     root = Path(root)
     if root.exists() and not root.is_dir():
         raise Monaco4DError(f"{root}: not a directory")
@@ -725,8 +773,9 @@ def _run(client, manifest: Manifest, mirrors: list[str], selection: Selection, r
             pos = slots.pop(0) if slots else 0
         bar = tqdm(total=shard.bytes, unit="B", unit_scale=True, desc=shard.name, leave=False,
                    disable=not opts.progress, position=pos)
+        attempts: list[str] = []
         try:
-            archive, n = fetcher.fetch(shard, bar)
+            archive, n = fetcher.fetch(shard, bar, attempts)
             report.fetched[shard.name] = report.fetched.get(shard.name, 0) + n
             previous = state.owned(shard.name)  # an earlier release's paths, read before its hash list is replaced
             try:
@@ -759,6 +808,8 @@ def _run(client, manifest: Manifest, mirrors: list[str], selection: Selection, r
             else:
                 report.failed[shard.name] = f"{where}: {err.strerror or err}"
         finally:
+            if attempts:
+                report.retried[shard.name] = attempts
             bar.close()
             with slot_lock:
                 if pos:
