@@ -9,23 +9,22 @@ a half-written image.
 from __future__ import annotations
 
 import os
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
+from monaco4d.atomic import temp_beside
 from monaco4d.errors import FormatError
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _PNG_COLOR_CHANNELS = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}  # colour type -> channels (3 = palette)
 
 
-def _atomic_target(path: Path, suffix: str):
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=suffix, dir=path.parent)
+def _atomic_target(path: Path, suffix: str) -> Path:
+    fd, tmp = temp_beside(path, suffix)
     os.close(fd)
-    return Path(tmp)
+    return tmp
 
 
 # ----------------------------------------------------------------------------------------- PNG

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from monaco4d.atomic import dir_mode
 from monaco4d.cameras import Camera, hfov_deg
 from monaco4d.errors import Monaco4DError
 from monaco4d.schema import (
@@ -222,7 +223,7 @@ def generate(out: Path, preset: str = "tiny", section: str = "main-straight", ca
         write_json(seq_dir / CAMERAS_FILE, cameras_to_json(cams))
         write_json(tmp / ROOT_INDEX, RootIndex([seq_id]).to_json())
         rays = _render_all(world, cams, times, seq_dir, ss, seed, workers, progress)
-        os.chmod(tmp, 0o755)
+        os.chmod(tmp, dir_mode())  # mkdtemp made it 0700
         if out.exists():
             trash = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
             os.replace(out, trash / "old")

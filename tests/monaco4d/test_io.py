@@ -105,3 +105,30 @@ def test_writes_are_atomic_no_temp_left(tmp_path):
 def test_srgb_transfer_roundtrip():
     x = np.linspace(0, 1, 101, dtype=np.float32)
     np.testing.assert_allclose(io.linear_to_srgb(io.srgb_to_linear(x)), x, atol=1e-6)
+
+
+def test_atomic_writes_get_ordinary_file_modes(tmp_path):
+    """Atomic writes go through a temporary file (mkstemp: 0600); the result must be readable like a
+    file made by open() — a dataset root is shared between users."""
+    import os
+
+    from monaco4d.schema import write_json
+
+    old = os.umask(0o022)
+    try:
+        import importlib
+
+        import monaco4d.atomic as atomic
+
+        importlib.reload(atomic)  # re-read the umask set above
+        assert atomic.file_mode() == 0o644 and atomic.dir_mode() == 0o755
+        io.write_png(tmp_path / "a.png", np.zeros((4, 5, 3), np.uint8))
+        io.write_exr(tmp_path / "d.exr", np.ones((4, 5), np.float32), ["Z"])
+        write_json(tmp_path / "m.json", {"a": 1})
+        (tmp_path / "plain").write_text("x")
+        for name in ("a.png", "d.exr", "m.json", "plain"):
+            assert (tmp_path / name).stat().st_mode & 0o777 == 0o644, name
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["a.png", "d.exr", "m.json", "plain"]  # no temp left
+    finally:
+        os.umask(old)
+        importlib.reload(atomic)
