@@ -11,7 +11,8 @@ Per camera and frame:
   clearly better than with the flow scaled by 1.2 (the error of a flow 20 % off), on the pixels
   where brightness constancy holds (surface orientation kept, sample inside the instance).
 Problems come back as ``path: problem`` lines, worst cameras first; :func:`deep_report` gives the
-per-camera figures.
+per-camera figures (and per frame pair), :func:`pair_warp` the warped image and error map of one
+frame pair (the pictures of ``validate --deep --report``).
 """
 
 from __future__ import annotations
@@ -105,6 +106,24 @@ class FrameIssue:
 
 
 @dataclass
+class PairFigures:
+    """Deep-check figures of one frame pair (t, t+1) of a camera (its share of the CameraReport sums)."""
+
+    t: int
+    hit_pixels: int
+    flowvalid_disagree: int
+    dyn_visible: int
+    mask_mismatch: int
+    photo_err: float
+    photo_err_probe: float
+    photo_pixels: int
+
+
+_PAIR_COUNTERS = ("hit_pixels", "flowvalid_disagree", "dyn_visible", "mask_mismatch", "photo_err",
+                  "photo_err_probe", "photo_pixels")
+
+
+@dataclass
 class CameraReport:
     """Deep-check figures of one camera (sums over its frames)."""
 
@@ -119,6 +138,7 @@ class CameraReport:
     photo_err_probe: float = 0.0    # same with the flow scaled by 1.2
     photo_pixels: int = 0
     issues: list[FrameIssue] = field(default_factory=list)
+    pairs: list[PairFigures] = field(default_factory=list)  # one per checked frame pair, in frame order
 
     @property
     def photometric(self) -> tuple[float, float]:
@@ -263,7 +283,11 @@ def camera_report(seq, cam: Camera) -> CameraReport:
         cur = check_frame_layers(seq, cam, t, rep)
         rgb = seq.rgb(cam, t)
         if prev is not None and "flow" in prev:
+            # the pair's share of the sums (what the report needs to pick a camera's worst pair)
+            before = [getattr(rep, k) for k in _PAIR_COUNTERS]
             check_flow_pair(seq, cam, t - 1, prev, cur, prev_rgb, rgb, rep)
+            rep.pairs.append(PairFigures(t - 1, *(getattr(rep, k) - b for k, b in zip(_PAIR_COUNTERS, before,
+                                                                                     strict=True))))
         prev, prev_rgb = cur, rgb
         rep.frames += 1
     if rep.dyn_visible and rep.mask_mismatch > MASK_MAX_MISMATCH * rep.dyn_visible:
@@ -306,12 +330,25 @@ def check_dataset(root, sequences=None, progress: bool = False, max_frames_per_c
     """Ground-truth self-consistency of a dataset: ``path: problem`` lines, worst cameras first and
     at most ``max_frames_per_camera`` frame-level lines per camera (then a count of the rest).
     Empty when every check passes. ``cameras`` restricts the check to these camera ids."""
+    return deep_check(root, sequences, progress, max_frames_per_camera, cameras)[1]
+
+
+def deep_check(root, sequences=None, progress: bool = False, max_frames_per_camera: int = 3,
+               cameras=None) -> tuple[list[CameraReport], list[str]]:
+    """:func:`check_dataset`'s lines together with the per-camera reports they come from (one pass
+    over the data); an unknown sequence is a :class:`~monaco4d.errors.Monaco4DError`."""
     from monaco4d.errors import Monaco4DError
 
     try:
         reports = deep_report(root, sequences, progress, cameras)
     except KeyError as err:
         raise Monaco4DError(str(err.args[0]) if err.args else str(err)) from None
+    return reports, problem_lines(reports, max_frames_per_camera)
+
+
+def problem_lines(reports: list[CameraReport], max_frames_per_camera: int = 3) -> list[str]:
+    """``path: problem`` lines of deep-check reports, worst camera first, at most
+    ``max_frames_per_camera`` lines per camera plus a count of the rest."""
     lines: list[tuple[float, list[str]]] = []
     for rep in reports:
         if not rep.issues:
@@ -324,3 +361,59 @@ def check_dataset(root, sequences=None, progress: bool = False, max_frames_per_c
         lines.append((ranked[0].severity, out))
     lines.sort(key=lambda x: -x[0])
     return [line for _, group in lines for line in group]
+
+
+def camera_severity(rep: CameraReport) -> float:
+    """Severity of a camera's worst problem (0 when it passes): the key that orders the problem lines."""
+    return max((i.severity for i in rep.issues), default=0.0)
+
+
+def worst_pair(rep: CameraReport) -> int | None:
+    """Frame t of the camera's worst checked pair (t, t+1), None without pairs: the pair with the
+    largest flowvalid disagreement among those over the per-frame limit, else the one with the
+    largest summed photometric error of the stored flow, else the most visible moving pixels."""
+    if not rep.pairs:
+        return None
+
+    def key(p: PairFigures) -> tuple[float, float, int]:
+        frac = p.flowvalid_disagree / p.hit_pixels if p.hit_pixels else 0.0
+        return (frac if frac > FLOWVALID_MAX_DISAGREE else 0.0, p.photo_err, p.dyn_visible)
+
+    return max(rep.pairs, key=key).t
+
+
+def stored_flow_warp(rgb: np.ndarray, rgb_next: np.ndarray, depth: np.ndarray, flow3d: np.ndarray,
+                     flowvalid: np.ndarray, cam: Camera, t: int) -> tuple[np.ndarray, np.ndarray]:
+    """Frame t+1 warped back onto frame t's pixel grid with the stored flow, and its error.
+
+    rgb, rgb_next ``uint8 [H, W, 3]`` (frames t and t+1 of ``cam``), depth ``[H, W]``, flow3d
+    ``[H, W, 3]`` and flowvalid ``uint8 [H, W]`` of frame t. Each pixel of t is moved by flow3d and
+    projected into t+1 (as the deep check does), and frame t+1 is sampled there bilinearly. Defined
+    where the stored flowvalid says the point is visible at t+1 and the projection lies in front of
+    the camera and inside the image. Returns the warped image ``float64 [H, W, 3]`` (0-255) and the
+    mean absolute RGB error against frame t ``float64 [H, W]`` (0-255); both NaN where undefined.
+    """
+    H, W = depth.shape
+    assert rgb.shape == rgb_next.shape == (H, W, 3) and flowvalid.shape == (H, W)
+    warped = np.full((H, W, 3), np.nan)
+    error = np.full((H, W), np.nan)
+    sel = np.isfinite(depth) & ((flowvalid & FLOW_VISIBLE_NEXT) > 0)
+    if not np.any(sel):
+        return warped, error
+    pts = moved_points(depth, np.nan_to_num(flow3d), cam, t)[sel]
+    uv, z = project_points(pts, cam.K(t + 1), cam.w2c(t + 1))
+    ok = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)
+    idx = np.flatnonzero(sel)[ok]
+    sample = _bilinear(rgb_next, uv[ok])
+    warped.reshape(-1, 3)[idx] = sample
+    error.reshape(-1)[idx] = np.abs(sample - rgb.reshape(-1, 3)[idx].astype(np.float64)).mean(axis=1)
+    return warped, error
+
+
+def pair_warp(seq, cam: Camera, t: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The pair (t, t+1) of ``cam`` read from a sequence and :func:`stored_flow_warp` of it: frame t,
+    frame t+1 (``uint8 [H, W, 3]``), the warped image ``[H, W, 3]`` and the error map ``[H, W]``."""
+    rgb, rgb_next = seq.rgb(cam, t), seq.rgb(cam, t + 1)
+    warped, error = stored_flow_warp(rgb, rgb_next, seq.depth(cam, t), seq.flow3d(cam, t), seq.flowvalid(cam, t),
+                                     cam, t)
+    return rgb, rgb_next, warped, error

@@ -18,6 +18,17 @@ import numpy as np
 
 from monaco4d.schema import FLOW_BEHIND_CAMERA, FLOW_OUT_OF_FRAME, MAX_INSTANCE_ID
 
+# The paper's inter-frame displacement regime, stated at 960x540; with the same lens and geometry it
+# scales with the image width (the tiny preset's 160 px sees 1/6 of it).
+PAPER_BAND_PX = (200.0, 400.0)
+PAPER_WIDTH = 960
+
+
+def band_px(width: int) -> tuple[float, float]:
+    """The paper's 200-400 px band scaled to an image ``width`` (px); unscaled for an unknown width (0)."""
+    s = width / PAPER_WIDTH if width > 0 else 1.0
+    return PAPER_BAND_PX[0] * s, PAPER_BAND_PX[1] * s
+
 
 @dataclass
 class FrameStats:
@@ -38,6 +49,8 @@ class CameraStats:
     frames: int                      # frames of the camera
     frames_with_car: int             # frames whose mask holds an instance pixel
     per_frame: list[FrameStats] = field(default_factory=list)
+    width: int = 0                   # image size of the camera (px); the displacement band scales with it
+    height: int = 0
 
     @property
     def car_fraction(self) -> float:
@@ -49,7 +62,8 @@ class CameraStats:
 
     def to_json(self) -> dict:
         return {"sequence": self.sequence, "camera": self.camera, "modality": self.modality, "split": self.split,
-                "orientation": self.orientation, "frames": self.frames, "frames_with_car": self.frames_with_car,
+                "orientation": self.orientation, "width": self.width, "height": self.height, "frames": self.frames,
+                "frames_with_car": self.frames_with_car,
                 "car_fraction": self.car_fraction, "peak_median_px": _num(self.peak("median_px")),
                 "peak_p95_px": _num(self.peak("p95_px")), "peak_max_px": _num(self.peak("max_px")),
                 "per_frame": [f.__dict__ for f in self.per_frame]}
@@ -78,7 +92,7 @@ def frame_displacements(depth: np.ndarray, flow3d: np.ndarray, mask: np.ndarray,
 
 def camera_stats(seq, cam) -> CameraStats:
     cs = CameraStats(seq.id, cam.id, cam.modality, cam.split, str(cam.extra.get("orientation", "")),
-                     len(cam.frames), 0)
+                     len(cam.frames), 0, width=cam.width, height=cam.height)
     for t in cam.frames:
         mask = seq.mask(cam, t)
         has_car = bool(np.any((mask >= 1) & (mask <= MAX_INSTANCE_ID)))

@@ -11,6 +11,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--deep", action="store_true",
                    help="also re-check ground-truth self-consistency (reprojection with flow3d, "
                         "flowvalid agreement, photometric warping error)")
+    p.add_argument("--report", metavar="DIR", default=None,
+                   help="with --deep: also write an HTML report (per-camera figures, image strips of the worst "
+                        "cameras) into DIR (new or empty); exit status and stderr are unchanged")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -18,19 +21,31 @@ def run(args: argparse.Namespace) -> int:
     import sys
     from pathlib import Path
 
-    from monaco4d.errors import FormatError
+    from monaco4d.errors import FormatError, Monaco4DError
     from monaco4d.validate import validate_dataset
 
     root = Path(args.root)
     if not root.is_dir():
         raise FormatError(root, "dataset root not found (not a directory)")
-    problems = validate_dataset(root, sequences=args.sequences, progress=not args.quiet)
-    if not problems and args.deep:
-        from monaco4d.consistency import check_dataset
+    if args.report:
+        if not args.deep:
+            raise Monaco4DError("--report needs --deep (the report shows the deep-check figures)")
+        from monaco4d.reports.page import check_report_dir
 
-        problems = check_dataset(root, sequences=args.sequences, progress=not args.quiet)
+        check_report_dir(Path(args.report))  # before the work, not after it
+    problems = validate_dataset(root, sequences=args.sequences, progress=not args.quiet)
+    reports = None  # stays None when the format validation fails: the deep checks do not run
+    if not problems and args.deep:
+        from monaco4d.consistency import deep_check
+
+        reports, problems = deep_check(root, sequences=args.sequences, progress=not args.quiet)
     for line in problems:
         print(line, file=sys.stderr)
+    if args.report:
+        from monaco4d.reports.deep_html import write_deep_report
+
+        index = write_deep_report(Path(args.report), root, reports, problems, progress=not args.quiet)
+        print(f"{index}: report written")
     if problems:
         print(f"{root}: {len(problems)} problem(s) found", file=sys.stderr)
         return 1

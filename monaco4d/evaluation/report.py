@@ -11,12 +11,12 @@ import csv
 import io
 import json
 import os
-import re
 import shutil
 import tempfile
 from pathlib import Path
 
 from monaco4d.evaluation.runner import COUNT_KEYS, METRIC_KEYS
+from monaco4d.plots import agg_figure, safe_name
 
 # (key, header, decimals); the paper prints VMAF/VE/PE with 2 decimals and PSNR-type values with 3.
 TABLE_COLUMNS = (
@@ -79,19 +79,11 @@ def _csv_value(v) -> str:
     return str(v)
 
 
-def _safe_name(s: str) -> str:
-    return re.sub(r"[^A-Za-z0-9._-]+", "_", s)
-
-
 def plot_sequence(path: Path, sid: str, seq: dict) -> None:
     """Per-frame PSNR and M-PSNR of every test view of one sequence (the temporal drift picture)."""
-    # The Agg canvas directly (no pyplot): no global backend switch in the caller's process.
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
     from matplotlib.ticker import MaxNLocator
 
-    fig = Figure(figsize=(11, 4))
-    FigureCanvasAgg(fig)
+    fig = agg_figure((11, 4))
     axes = fig.subplots(1, 2, sharex=True)
     for vid, view in seq["views"].items():
         frames = [f["frame"] for f in view["per_frame"]]
@@ -141,7 +133,7 @@ def write_reports(out_dir: Path, summary: dict, details: dict) -> list[Path]:
         (tmp / "plots").mkdir()
         plots = []
         for sid, seq in details["sequences"].items():
-            name = f"{_safe_name(sid)}_psnr.png"
+            name = f"{safe_name(sid)}_psnr.png"
             plot_sequence(tmp / "plots" / name, sid, seq)
             plots.append(name)
         written = []
