@@ -304,21 +304,26 @@ def camera_report(seq, cam: Camera) -> CameraReport:
     return rep
 
 
-def deep_report(root, sequences=None, progress: bool = False, cameras=None) -> list[CameraReport]:
+def deep_report(root, sequences=None, progress: bool = False, cameras=None,
+                complete_only: bool = False) -> list[CameraReport]:
     """Per-camera deep-check reports of a dataset root (every camera of every sequence, or only
-    the camera ids in ``cameras``)."""
+    the camera ids in ``cameras``). ``complete_only`` skips cameras that lack a layer directory
+    (a partial download: ``validate --partial --deep``)."""
     from pathlib import Path
 
     from tqdm import tqdm
 
     from monaco4d.dataset import Dataset
+    from monaco4d.schema import LAYERS
+    from monaco4d.validate import present_layers
 
     ds = Dataset(Path(root))
     ids = ds.sequence_ids if not sequences else list(sequences)
     jobs = []
     for sid in ids:
         seq = ds[sid]
-        jobs += [(seq, c) for c in seq.cameras() if cameras is None or c.id in cameras]
+        jobs += [(seq, c) for c in seq.cameras() if (cameras is None or c.id in cameras)
+                 and (not complete_only or len(present_layers(seq.path, c)) == len(LAYERS))]
     reports = []
     for seq, cam in tqdm(jobs, desc="validate --deep", unit="cam", disable=not progress, leave=False):
         reports.append(camera_report(seq, cam))
@@ -334,13 +339,13 @@ def check_dataset(root, sequences=None, progress: bool = False, max_frames_per_c
 
 
 def deep_check(root, sequences=None, progress: bool = False, max_frames_per_camera: int = 3,
-               cameras=None) -> tuple[list[CameraReport], list[str]]:
+               cameras=None, complete_only: bool = False) -> tuple[list[CameraReport], list[str]]:
     """:func:`check_dataset`'s lines together with the per-camera reports they come from (one pass
     over the data); an unknown sequence is a :class:`~monaco4d.errors.Monaco4DError`."""
     from monaco4d.errors import Monaco4DError
 
     try:
-        reports = deep_report(root, sequences, progress, cameras)
+        reports = deep_report(root, sequences, progress, cameras, complete_only)
     except KeyError as err:
         raise Monaco4DError(str(err.args[0]) if err.args else str(err)) from None
     return reports, problem_lines(reports, max_frames_per_camera)

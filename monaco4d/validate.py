@@ -35,8 +35,16 @@ _EXR_TYPES = {"float32": {"FLOAT"}, "float16|float32": {"HALF", "FLOAT"}}
 _FLOWVALID_BITS = 0b1111
 
 
-def validate_dataset(root: str | Path, sequences: list[str] | None = None, progress: bool = False) -> list[str]:
-    """Every problem of a dataset root as ``"path: problem"`` (an empty list means valid)."""
+def validate_dataset(root: str | Path, sequences: list[str] | None = None, progress: bool = False,
+                     partial: bool = False, skipped: list[str] | None = None) -> list[str]:
+    """Every problem of a dataset root as ``"path: problem"`` (an empty list means valid).
+
+    A layer directory, or a camera's directory inside a layer, that is absent altogether is one
+    problem line (not one per frame). With ``partial`` such absences are allowed — a download of
+    some components or modalities, or from a host that withholds the test cameras' GT — and are
+    listed in ``skipped`` (``"path: not present"``) instead; every camera directory that exists must
+    still be complete and correct.
+    """
     root = Path(root)
     try:
         index = load_root_index(root)
@@ -48,7 +56,7 @@ def validate_dataset(root: str | Path, sequences: list[str] | None = None, progr
         if seq_id not in index.sequences:
             problems.append(f"{root / ROOT_INDEX}: sequence {seq_id!r} is not listed")
             continue
-        problems.extend(validate_sequence(root / seq_id, progress=progress))
+        problems.extend(validate_sequence(root / seq_id, progress=progress, partial=partial, skipped=skipped))
     known = set(index.sequences) | {ROOT_INDEX}
     for entry in sorted(root.iterdir()):
         if entry.name not in known and not entry.name.startswith("."):
@@ -56,7 +64,17 @@ def validate_dataset(root: str | Path, sequences: list[str] | None = None, progr
     return problems
 
 
-def validate_sequence(seq_dir: Path, progress: bool = False) -> list[str]:
+def present_layers(seq_dir: Path, cam: Camera) -> list[str]:
+    """Names of the layers whose directory for ``cam`` exists in the sequence directory."""
+    return [name for name in LAYERS if (Path(seq_dir) / name / cam.id).is_dir()]
+
+
+def _expected_frames(layer: Layer, cam: Camera) -> int:
+    return len(cam.frames) - (0 if layer.last_frame else 1)
+
+
+def validate_sequence(seq_dir: Path, progress: bool = False, partial: bool = False,
+                      skipped: list[str] | None = None) -> list[str]:
     seq_dir = Path(seq_dir)
     if not seq_dir.is_dir():
         return [f"{seq_dir}: sequence directory listed in {ROOT_INDEX} does not exist"]
@@ -66,6 +84,26 @@ def validate_sequence(seq_dir: Path, progress: bool = False) -> list[str]:
     except FormatError as err:
         return [str(err)]
     problems: list[str] = []
+    absent: set[tuple[str, str]] = set()  # (layer, camera) whose directory is missing altogether
+
+    def note(path: Path, problem: str) -> None:
+        if not partial:
+            problems.append(f"{path}: {problem}")
+        elif skipped is not None:
+            skipped.append(f"{path}: not present")
+
+    for name, layer in LAYERS.items():
+        need = {c.id: _expected_frames(layer, c) for c in cams if _expected_frames(layer, c) > 0}
+        if not need:
+            continue
+        if not (seq_dir / name).is_dir():
+            absent |= {(name, cid) for cid in need}
+            note(seq_dir / name, f"missing layer directory ({sum(need.values())} files expected)")
+            continue
+        for cid, n in need.items():
+            if not (seq_dir / name / cid).is_dir():
+                absent.add((name, cid))
+                note(seq_dir / name / cid, f"missing camera directory ({n} files expected)")
     expected = set()
     jobs = [(cam, t) for cam in cams for t in cam.frames]
     it: Iterator = iter(jobs)
@@ -76,7 +114,7 @@ def validate_sequence(seq_dir: Path, progress: bool = False) -> list[str]:
     for cam, t in it:
         decoded: dict[str, np.ndarray] = {}
         for layer in LAYERS.values():
-            if not layer.last_frame and t == cam.last:
+            if (not layer.last_frame and t == cam.last) or (layer.name, cam.id) in absent:
                 continue
             path = layer.path(seq_dir, cam.id, t)
             expected.add(path)

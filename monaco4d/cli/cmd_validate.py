@@ -14,6 +14,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--report", metavar="DIR", default=None,
                    help="with --deep: also write an HTML report (per-camera figures, image strips of the worst "
                         "cameras) into DIR (new or empty); exit status and stderr are unchanged")
+    p.add_argument("--partial", action="store_true",
+                   help="accept absent layer and camera directories (a download of some components or "
+                        "modalities, or test GT withheld); what exists must be complete. With --deep, only "
+                        "cameras with every layer are deep-checked")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -33,12 +37,18 @@ def run(args: argparse.Namespace) -> int:
         from monaco4d.reports.page import check_report_dir
 
         check_report_dir(Path(args.report))  # before the work, not after it
-    problems = validate_dataset(root, sequences=args.sequences, progress=not args.quiet)
+    skipped: list[str] = []
+    problems = validate_dataset(root, sequences=args.sequences, progress=not args.quiet, partial=args.partial,
+                                skipped=skipped)
+    if skipped:
+        print(f"{root}: --partial: {len(skipped)} layer or camera director{'y' if len(skipped) == 1 else 'ies'} "
+              f"not present, skipped (e.g. {skipped[0].rsplit(': ', 1)[0]})")
     reports = None  # stays None when the format validation fails: the deep checks do not run
     if not problems and args.deep:
         from monaco4d.consistency import deep_check
 
-        reports, problems = deep_check(root, sequences=args.sequences, progress=not args.quiet)
+        reports, problems = deep_check(root, sequences=args.sequences, progress=not args.quiet,
+                                       complete_only=args.partial)
     for line in problems:
         print(line, file=sys.stderr)
     if args.report:
@@ -49,5 +59,6 @@ def run(args: argparse.Namespace) -> int:
     if problems:
         print(f"{root}: {len(problems)} problem(s) found", file=sys.stderr)
         return 1
-    print(f"{root}: valid Monaco4D dataset{' (deep checks passed)' if args.deep else ''}")
+    kind = "valid Monaco4D dataset" + (" (partial: what is present)" if skipped else "")
+    print(f"{root}: {kind}{' (deep checks passed)' if args.deep else ''}")
     return 0

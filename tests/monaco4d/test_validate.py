@@ -77,6 +77,8 @@ DEFECTS = {
                              "sequence directory listed in monaco4d.json does not exist"),
     "malformed cameras.json": (lambda r: (r / D / "cameras.json").write_text("{"), "cameras.json: malformed JSON"),
     "stray entry": (lambda r: (r / "notes.txt").write_text("x"), "notes.txt: not part of the dataset"),
+    "missing layer dir": (lambda r: shutil.rmtree(r / D / "normal"), "normal: missing layer directory"),
+    "missing camera dir": (lambda r: shutil.rmtree(r / D / "depth/ts01"), "depth/ts01: missing camera directory"),
 }
 
 
@@ -147,3 +149,47 @@ def test_help_does_not_import_heavy_modules():
             "print(heavy); sys.exit(1 if heavy else 0)")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+def test_missing_directories_are_one_line_each(tree):
+    shutil.rmtree(tree / D / "normal")
+    shutil.rmtree(tree / D / "mask" / "ts00")
+    problems = validate_dataset(tree)
+    assert len(problems) == 2, problems
+    assert problems[0].endswith(f"{D}/normal: missing layer directory (10 files expected)"), problems
+    assert problems[1].endswith(f"{D}/mask/ts00: missing camera directory (3 files expected)"), problems
+
+
+def test_partial_accepts_absent_directories_but_not_missing_files(tree, capsys):
+    """A download of some components / modalities (or with test GT withheld) lacks whole layer or
+    camera directories; --partial accepts that, yet a file missing inside a present directory is
+    still a problem."""
+    for layer in ("depth", "normal", "flow3d", "flowvalid"):
+        shutil.rmtree(tree / D / layer)
+    shutil.rmtree(tree / D / "rgb" / "ts01")
+    assert main(["validate", str(tree), "--quiet"]) == 1
+    capsys.readouterr()
+    skipped: list[str] = []
+    assert validate_dataset(tree, partial=True, skipped=skipped) == []
+    assert len(skipped) == 5 and all(line.endswith(": not present") for line in skipped)
+    assert main(["validate", str(tree), "--partial", "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert "5 layer or camera directories not present" in out and "partial" in out
+    (tree / D / "rgb" / "ts00" / "000001.png").unlink()
+    assert main(["validate", str(tree), "--partial", "--quiet"]) == 1
+    assert "rgb/ts00/000001.png: missing file" in capsys.readouterr().err
+
+
+def test_partial_deep_checks_only_complete_cameras(tiny_root, tmp_path):
+    from monaco4d.consistency import deep_report
+    from monaco4d.dataset import Dataset
+
+    root = shutil.copytree(tiny_root, tmp_path / "partial")
+    seq = Dataset(root)[0]
+    gone = seq.cameras(split="test")[0]
+    shutil.rmtree(root / seq.id / "flow3d" / gone.id)
+    keep = [c.id for c in seq.cameras(modality="trackside") if c.id != gone.id][:2]
+    reports = deep_report(root, cameras=[gone.id, *keep], complete_only=True)
+    assert sorted(r.camera for r in reports) == sorted(keep)
+    assert main(["validate", str(root), "--partial", "--deep", "--quiet"]) == 0
+    assert main(["validate", str(root), "--deep", "--quiet"]) == 1
