@@ -40,6 +40,12 @@ def moved_points(depth: np.ndarray, flow3d: np.ndarray, cam: Camera, t: int) -> 
     return pts
 
 
+def in_view(uv: np.ndarray, z: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Points at pixel positions uv ``[N, 2]`` with camera depth z ``[N]`` that lie in front of the
+    camera and inside a ``width`` x ``height`` image ``[N]``."""
+    return (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0) & (uv[:, 1] < height)
+
+
 def depth_interval_test(uv: np.ndarray, z: np.ndarray, depth: np.ndarray, rtol: float = DEPTH_RTOL) -> np.ndarray:
     """Visibility of points at continuous pixel positions uv ``[N, 2]`` with camera depth z ``[N]``
     against a depth map ``[H, W]``: visible when z lies within the range of the 2x2 surrounding
@@ -118,6 +124,26 @@ class PairFigures:
     photo_err_probe: float
     photo_pixels: int
 
+    @property
+    def flowvalid_fails(self) -> bool:
+        """More than FLOWVALID_MAX_DISAGREE of the pair's surface pixels disagree (the per-frame check)."""
+        return _flowvalid_over_limit(self.flowvalid_disagree, self.hit_pixels)
+
+    @property
+    def photometric(self) -> tuple[float, float]:
+        """Mean warping error of the stored flow and of the probe flow over the pair (NaN without evidence)."""
+        return _mean_errors(self.photo_err, self.photo_err_probe, self.photo_pixels)
+
+
+def _flowvalid_over_limit(disagree: int, hit: int) -> bool:
+    return hit > 0 and disagree > FLOWVALID_MAX_DISAGREE * hit
+
+
+def _mean_errors(err: float, err_probe: float, pixels: int) -> tuple[float, float]:
+    if pixels == 0:
+        return float("nan"), float("nan")
+    return err / pixels, err_probe / pixels
+
 
 _PAIR_COUNTERS = ("hit_pixels", "flowvalid_disagree", "dyn_visible", "mask_mismatch", "photo_err",
                   "photo_err_probe", "photo_pixels")
@@ -143,9 +169,7 @@ class CameraReport:
     @property
     def photometric(self) -> tuple[float, float]:
         """Mean warping error of the stored flow and of the probe flow (NaN without evidence)."""
-        if self.photo_pixels == 0:
-            return float("nan"), float("nan")
-        return self.photo_err / self.photo_pixels, self.photo_err_probe / self.photo_pixels
+        return _mean_errors(self.photo_err, self.photo_err_probe, self.photo_pixels)
 
     def to_json(self) -> dict:
         e, p = self.photometric
@@ -242,7 +266,7 @@ def check_flow_pair(seq, cam: Camera, t: int, cur: dict, nxt: dict, rgb: np.ndar
     n_hit = int(np.count_nonzero(hit))
     rep.hit_pixels += n_hit
     rep.flowvalid_disagree += dis
-    if n_hit and dis > FLOWVALID_MAX_DISAGREE * n_hit:
+    if _flowvalid_over_limit(dis, n_hit):
         rep.issues.append(FrameIssue(
             str(LAYERS["flowvalid"].path(seq.path, cam.id, t)),
             f"{100.0 * dis / n_hit:.1f}% of surface pixels have flowvalid bits that disagree with depth + flow3d "
@@ -259,7 +283,7 @@ def check_flow_pair(seq, cam: Camera, t: int, cur: dict, nxt: dict, rgb: np.ndar
     # photometric: stored flow vs the same flow scaled by 1.2 (sky never counts)
     probe_pts = moved_points(depth, FLOW_SCALE_PROBE * np.nan_to_num(flow), cam, t)[dyn]
     uvp, zp = project_points(probe_pts, cam.K(t + 1), cam.w2c(t + 1))
-    ok = (zp > 0) & (uvp[:, 0] >= 0) & (uvp[:, 0] < cam.width) & (uvp[:, 1] >= 0) & (uvp[:, 1] < cam.height)
+    ok = in_view(uvp, zp, cam.width, cam.height)
     ok &= np.linalg.norm(uvp - uv, axis=1) > 1.0  # the probe must actually move the sample
     ok &= np.all(ids == mask[dyn][:, None], axis=1)  # interior at t+1: bilinear sampling stays on the car
     n_now = cur["normals"][dyn].astype(np.float64)
@@ -381,8 +405,8 @@ def worst_pair(rep: CameraReport) -> int | None:
         return None
 
     def key(p: PairFigures) -> tuple[float, float, int]:
-        frac = p.flowvalid_disagree / p.hit_pixels if p.hit_pixels else 0.0
-        return (frac if frac > FLOWVALID_MAX_DISAGREE else 0.0, p.photo_err, p.dyn_visible)
+        frac = p.flowvalid_disagree / p.hit_pixels if p.flowvalid_fails else 0.0
+        return (frac, p.photo_err, p.dyn_visible)
 
     return max(rep.pairs, key=key).t
 
@@ -407,7 +431,7 @@ def stored_flow_warp(rgb: np.ndarray, rgb_next: np.ndarray, depth: np.ndarray, f
         return warped, error
     pts = moved_points(depth, np.nan_to_num(flow3d), cam, t)[sel]
     uv, z = project_points(pts, cam.K(t + 1), cam.w2c(t + 1))
-    ok = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)
+    ok = in_view(uv, z, cam.width, cam.height)
     idx = np.flatnonzero(sel)[ok]
     sample = _bilinear(rgb_next, uv[ok])
     warped.reshape(-1, 3)[idx] = sample

@@ -93,7 +93,7 @@ def validate_sequence(seq_dir: Path, progress: bool = False, partial: bool = Fal
             skipped.append(f"{path}: not present")
 
     for name, layer in LAYERS.items():
-        need = {c.id: _expected_frames(layer, c) for c in cams if _expected_frames(layer, c) > 0}
+        need = {c.id: n for c in cams if (n := _expected_frames(layer, c)) > 0}
         if not need:
             continue
         if not (seq_dir / name).is_dir():

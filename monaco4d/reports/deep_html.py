@@ -72,7 +72,7 @@ def _pct(num: int, den: int) -> float:
 
 
 def _flowvalid_over(rep: CameraReport) -> bool:
-    return any(p.hit_pixels and p.flowvalid_disagree > FLOWVALID_MAX_DISAGREE * p.hit_pixels for p in rep.pairs)
+    return any(p.flowvalid_fails for p in rep.pairs)
 
 
 def strip_anchor(rep: CameraReport) -> str:
@@ -177,8 +177,7 @@ def _deep_body(root: Path | str, ranked: list[CameraReport], picks: list[tuple[C
                     f"warp against frame t, black 0 to light yellow {ERROR_VMAX:.0f}+ of 255.</p>")
     for r, t in picks:
         pf = next(p for p in r.pairs if p.t == t)
-        e = pf.photo_err / pf.photo_pixels if pf.photo_pixels else float("nan")
-        ep = pf.photo_err_probe / pf.photo_pixels if pf.photo_pixels else float("nan")
+        e, ep = pf.photometric
         status = "fail" if r.issues else "pass"
         body.append(
             f'<figure id="{esc(strip_anchor(r))}" class="{status}">'

@@ -20,6 +20,11 @@ from monaco4d.stats import PAPER_BAND_PX, PAPER_WIDTH, CameraStats, band_px, for
 BAND_COLOUR = "#2ca02c"
 
 
+def plot_name(sid: str, kind: str) -> str:
+    """File name of a sequence's plot: ``kind`` is ``p95_per_frame`` or ``peak_p95_hist``."""
+    return f"{safe_name(sid)}_{kind}.png"
+
+
 def band_class(px: float, width: int) -> str:
     """``below`` / ``in`` / ``above`` the band at the camera's width (CSS class of its cells)."""
     lo, hi = band_px(width)
@@ -132,10 +137,10 @@ def write_stats_report(out: Path, stats: list[CameraStats], root: Path | str = "
     for sid, cams in seqs.items():
         ts = [c for c in cams if c.modality == "trackside" and c.per_frame]
         if ts:
-            plots.append((f"{safe_name(sid)}_p95_per_frame.png", plot_p95_per_frame, sid, ts))
+            plots.append((plot_name(sid, "p95_per_frame"), plot_p95_per_frame, sid, ts))
         seen = [c for c in cams if c.per_frame]
         if seen:
-            plots.append((f"{safe_name(sid)}_peak_p95_hist.png", plot_peak_histogram, sid, seen))
+            plots.append((plot_name(sid, "peak_p95_hist"), plot_peak_histogram, sid, seen))
     out = Path(out)
     with report_dir(out) as tmp:
         for name, fn, sid, cams in tqdm(plots, desc="stats report", unit="plot", disable=not progress, leave=False):
@@ -158,13 +163,13 @@ def _page(root: Path | str, seqs: dict[str, list[CameraStats]], made: set[str]) 
     for sid, cams in seqs.items():
         body.append(f'<h2 id="{esc(safe_name(sid))}">{esc(sid)}</h2>')
         body.append(camera_table(cams))
-        for name, caption in ((f"{safe_name(sid)}_p95_per_frame.png", "per-frame p95 displacement of every "
+        for name, caption in ((plot_name(sid, "p95_per_frame"), "per-frame p95 displacement of every "
                                "trackside camera (frames without a car in view are gaps)"),
-                              (f"{safe_name(sid)}_peak_p95_hist.png", "per-camera peak p95 displacement")):
+                              (plot_name(sid, "peak_p95_hist"), "per-camera peak p95 displacement")):
             if name in made:
                 body.append(f'<figure><img class="plot" src="{esc(name)}" alt="{esc(caption)}">'
                             f"<figcaption>{esc(caption)}; shaded: the paper's band</figcaption></figure>")
-        if f"{safe_name(sid)}_p95_per_frame.png" not in made:
+        if plot_name(sid, "p95_per_frame") not in made:
             body.append("<p>No trackside camera with a car in view in this selection: no per-frame plot.</p>")
     all_cams = [c for cams in seqs.values() for c in cams]
     body.append(f"<details><summary>The table as <code>monaco4d stats</code> prints it</summary>"
