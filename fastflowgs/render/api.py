@@ -9,7 +9,7 @@ from torch import Tensor
 
 from .constants import EPS2D, FAR_PLANE, NEAR_PLANE
 
-BACKENDS = ("auto", "torch", "gsplat")
+BACKENDS = ("auto", "torch", "numba", "gsplat")
 
 
 @dataclass
@@ -68,6 +68,13 @@ def _check_inputs(
         raise ValueError(f"all inputs must be on one device, got {sorted(map(str, devs))}")
 
 
+def numba_available() -> bool:
+    """True when numba can be imported (the compiled CPU backend)."""
+    import importlib.util
+
+    return importlib.util.find_spec("numba") is not None
+
+
 def gsplat_available() -> bool:
     """True when gsplat can be imported (does not compile or touch CUDA)."""
     import importlib.util
@@ -97,8 +104,9 @@ def rasterize(
 ) -> RenderOutput:
     """Differentiable Gaussian splatting; see docs/renderer.md for conventions and constants.
 
-    backend: "auto" (gsplat for CUDA tensors when importable, else the PyTorch backend), "torch"
-    (pure PyTorch, any device) or "gsplat" (CUDA tensors only; never given CPU tensors because
+    backend: "auto" (gsplat for CUDA tensors when importable; numba for CPU tensors when importable; else
+    the PyTorch backend), "torch" (pure PyTorch, any device), "numba" (compiled, CPU tensors, no gradient to
+    viewmats / Ks) or "gsplat" (CUDA tensors only; never given CPU tensors because
     gsplat would JIT-compile CUDA). SH: colors [N, K, 3] with sh_degree None uses the full degree
     sqrt(K) - 1; colours are clamp_min(SH + 0.5, 0) as in gsplat.
     """
@@ -115,7 +123,11 @@ def rasterize(
         elif not 0 <= sh_degree <= full:
             raise ValueError(f"sh_degree {sh_degree} needs more than the K={colors.shape[1]} coefficients given")
     if backend == "auto":
-        backend = "gsplat" if (means.is_cuda and gsplat_available()) else "torch"
+        if means.is_cuda:
+            backend = "gsplat" if gsplat_available() else "torch"
+        else:
+            cams_grad = viewmats.requires_grad or Ks.requires_grad  # only the torch backend differentiates cameras
+            backend = "numba" if (means.device.type == "cpu" and numba_available() and not cams_grad) else "torch"
     args = dict(
         means=means, quats=quats, scales=scales, opacities=opacities, colors=colors, viewmats=viewmats,
         Ks=Ks, width=width, height=height, sh_degree=sh_degree, backgrounds=backgrounds, top_k=top_k,
@@ -127,6 +139,10 @@ def rasterize(
         from .gsplat_backend import rasterize_gsplat
 
         return rasterize_gsplat(**args, **backend_options)
+    if backend == "numba":
+        from .numba_backend import rasterize_numba
+
+        return rasterize_numba(**args, **backend_options)
     from .cpu import rasterize_torch
 
     return rasterize_torch(**args, **backend_options)

@@ -89,6 +89,42 @@ def gsplat_tile_rect(means2d: Tensor, radii: Tensor, width: int, height: int) ->
     return (torch.stack([x0, x1, y0, y1], dim=-1) * GSPLAT_TILE).to(torch.int64)
 
 
+def candidate_boxes(
+    means2d: Tensor, covars2d: Tensor, opacities: Tensor, radii: Tensor, width: int, height: int
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Per Gaussian, the inclusive pixel box that can hold its contributing pixels: gsplat's tile rectangle
+    (rule 1) intersected with the bounding box of its opacity-aware ellipse (rule 2).
+
+    means2d [M, 2], covars2d [M, 3] (xx, xy, yy), opacities [M], radii [M, 2] per-axis or [M, 1] ->
+    (u0, u1, v0, v1 [M] int64, live [M] bool, q [M] = max(2 ln(255 o), 0)). No gradient."""
+    with torch.no_grad():
+        m, cov = means2d.detach(), covars2d.detach()
+        o = opacities.detach().to(m.dtype)
+        rad = radii if radii.dim() == 2 else radii[:, None]
+        # Opacity-aware ellipse extent: o*exp(-sigma) >= 1/255  <=>  d^T S^-1 d <= 2 ln(255 o).
+        q = 2.0 * torch.log((o / ALPHA_MIN).clamp_min(1e-30))
+        live = (rad > 0).all(-1) & (q >= 0) & torch.isfinite(m).all(-1)
+        qs = q.clamp_min(0)
+        # A small margin only costs a few extra (exactly evaluated) pairs; it never loses one.
+        ex = torch.sqrt(qs * cov[:, 0].clamp_min(0)) * (1 + 1e-6) + 1e-3
+        ey = torch.sqrt(qs * cov[:, 2].clamp_min(0)) * (1 + 1e-6) + 1e-3
+        rect = gsplat_tile_rect(m, rad if rad.shape[-1] == 2 else rad[:, 0], width, height)  # [M, 4]
+        big = float(max(width, height) + 2 * GSPLAT_TILE)
+        mxc = m[:, 0].clamp(-big, 2 * big)
+        myc = m[:, 1].clamp(-big, 2 * big)
+        # pixel u is a candidate iff |u + 0.5 - mx| <= ex
+        u0 = torch.ceil((mxc - ex - 0.5).clamp(-big, 2 * big)).to(torch.int64)
+        u1 = torch.floor((mxc + ex - 0.5).clamp(-big, 2 * big)).to(torch.int64)
+        v0 = torch.ceil((myc - ey - 0.5).clamp(-big, 2 * big)).to(torch.int64)
+        v1 = torch.floor((myc + ey - 0.5).clamp(-big, 2 * big)).to(torch.int64)
+        u0 = torch.maximum(u0, rect[:, 0]).clamp_min(0)
+        u1 = torch.minimum(u1, rect[:, 1] - 1).clamp_max(width - 1)
+        v0 = torch.maximum(v0, rect[:, 2]).clamp_min(0)
+        v1 = torch.minimum(v1, rect[:, 3] - 1).clamp_max(height - 1)
+        live &= (u1 >= u0) & (v1 >= v0)
+    return u0, u1, v0, v1, live, qs
+
+
 def build_plan(
     means2d: Tensor,  # [C, N, 2]
     covars2d: Tensor,  # [C, N, 3] (xx, xy, yy) with eps2d
@@ -119,27 +155,7 @@ def build_plan(
         cov = covars2d.detach().reshape(-1, 3)
         o = opacities.detach().reshape(-1).to(fdt)
         rad = radii.reshape(C * N, 2 if radii.dim() == 3 else 1)
-        # Opacity-aware ellipse extent: o*exp(-sigma) >= 1/255  <=>  d^T S^-1 d <= 2 ln(255 o).
-        q = 2.0 * torch.log((o / ALPHA_MIN).clamp_min(1e-30))
-        live = (rad > 0).all(-1) & (q >= 0) & torch.isfinite(m).all(-1)
-        qs = q.clamp_min(0)
-        # A small margin only costs a few extra (exactly evaluated) pairs; it never loses one.
-        ex = torch.sqrt(qs * cov[:, 0].clamp_min(0)) * (1 + 1e-6) + 1e-3
-        ey = torch.sqrt(qs * cov[:, 2].clamp_min(0)) * (1 + 1e-6) + 1e-3
-        rect = gsplat_tile_rect(m, rad if rad.shape[-1] == 2 else rad[:, 0], width, height)  # [CN, 4]
-        big = float(max(width, height) + 2 * GSPLAT_TILE)
-        mxc = m[:, 0].clamp(-big, 2 * big)
-        myc = m[:, 1].clamp(-big, 2 * big)
-        # pixel u is a candidate iff |u + 0.5 - mx| <= ex
-        u0 = torch.ceil((mxc - ex - 0.5).clamp(-big, 2 * big)).to(torch.int64)
-        u1 = torch.floor((mxc + ex - 0.5).clamp(-big, 2 * big)).to(torch.int64)
-        v0 = torch.ceil((myc - ey - 0.5).clamp(-big, 2 * big)).to(torch.int64)
-        v1 = torch.floor((myc + ey - 0.5).clamp(-big, 2 * big)).to(torch.int64)
-        u0 = torch.maximum(u0, rect[:, 0]).clamp_min(0)
-        u1 = torch.minimum(u1, rect[:, 1] - 1).clamp_max(width - 1)
-        v0 = torch.maximum(v0, rect[:, 2]).clamp_min(0)
-        v1 = torch.minimum(v1, rect[:, 3] - 1).clamp_max(height - 1)
-        live &= (u1 >= u0) & (v1 >= v0)
+        u0, u1, v0, v1, live, qs = candidate_boxes(m, cov, o, rad, width, height)
         tx0, tx1 = torch.div(u0, ts, rounding_mode="floor"), torch.div(u1, ts, rounding_mode="floor")
         ty0, ty1 = torch.div(v0, ts, rounding_mode="floor"), torch.div(v1, ts, rounding_mode="floor")
         nx = torch.where(live, tx1 - tx0 + 1, torch.zeros_like(tx0))

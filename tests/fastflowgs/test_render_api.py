@@ -15,9 +15,10 @@ def _scene():
     return random_scene(30, 0)
 
 
-def test_auto_backend_on_cpu_is_torch_and_gsplat_refuses_cpu():
+def test_auto_backend_on_cpu_is_numba_and_gsplat_refuses_cpu():
     out = rasterize(*_scene(), 40, 30)
-    assert out.backend == "torch"
+    assert out.backend == "numba"  # the compiled CPU backend (numba is a core dependency)
+    assert rasterize(*_scene(), 40, 30, backend="torch").backend == "torch"
     with pytest.raises(ValueError, match="CUDA"):
         rasterize(*_scene(), 40, 30, backend="gsplat")
     with pytest.raises(ValueError, match="backend"):
