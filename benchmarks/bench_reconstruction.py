@@ -5,11 +5,14 @@ ceiling, and per-frame step(t) time of 3DGS-Base, on a freshly generated synthet
                                        [--threads N] [--json out.json]
 
 Coverage: the share of test-view pixels at t = 0 onto which at least one train pixel forward-splats with
-its GT depth (train pixels back-projected and re-projected into the test view; the issue's definition),
-and the stricter share where the splatted point is the surface the test view sees (depth within 5 % of
-the test view's GT depth). PSNR is also reported over the strictly covered pixels. Reference for the step
-time: the same finetune iterations with the dynamic layer rendered over the full train views instead of the
-crop windows (``crop=False``), on the same model and frame in the same run, best of two each.
+its GT depth (train pixels back-projected and re-projected into the test view), with and without the test
+view's sky pixels counted as covered (the issue's ~60-70 % counts them: the skybox is fitted from the train
+views' sky); and the stricter share where the splatted point is the surface the test view sees (depth within
+5 % of the test view's GT depth). PSNR is also reported over the strictly covered pixels, beside a reference
+measured in the same run: the PSNR there of the train pixels themselves, forward-splatted with GT depth
+(z-buffered, nearest point wins) — what exact geometry with one train view's colours gives. Reference for
+the step time: the same finetune iterations with the dynamic layer rendered over the full train views instead
+of the crop windows (``crop=False``), on the same model and frame in the same run, best of two each.
 """
 
 from __future__ import annotations
@@ -56,6 +59,32 @@ def coverage_masks(seq, t: int = 0, tol: float | None = None) -> dict[str, np.nd
     return out
 
 
+def forward_splat(seq, t: int = 0) -> dict[str, np.ndarray]:
+    """Per test camera at t, float [H, W, 3] in [0, 1]: the train views' static pixels forward-splatted with their
+    GT depth, nearest point per pixel (0 where nothing lands)."""
+    pts, cols = [], []
+    for c in seq.cameras(split="train"):
+        if not c.exists_at(t):
+            continue
+        d = seq.depth(c, t)
+        v, u = np.nonzero(np.isfinite(d) & (seq.mask(c, t) == 0))
+        pts.append(c.unproject(np.stack([u + 0.5, v + 0.5], -1), d[v, u], t))
+        cols.append(seq.rgb(c, t)[v, u].astype(np.float64) / 255.0)
+    pts, cols = np.concatenate(pts), np.concatenate(cols)
+    out = {}
+    for c in seq.cameras(split="test"):
+        if not c.exists_at(t):
+            continue
+        uv, z = c.project(pts, t)
+        u, v = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
+        ok = (z > 0) & (u >= 0) & (v >= 0) & (u < c.width) & (v < c.height)
+        order = np.argsort(-z[ok])  # farthest first, so the nearest point is written last
+        img = np.zeros((c.height, c.width, 3))
+        img[v[ok][order], u[ok][order]] = cols[ok][order]
+        out[c.id] = img
+    return out
+
+
 def _psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) -> float:
     err = ((a.astype(np.float64) - b.astype(np.float64)) / 255.0) ** 2
     mse = err.mean() if mask is None else err[mask].mean()
@@ -89,14 +118,17 @@ def main(argv: list[str] | None = None) -> int:
         init_s = time.perf_counter() - t0
         cov = coverage_masks(seq, 0, tol=0.05)
         land = coverage_masks(seq, 0)
-        psnrs, psnr_cov, covs, lands = [], [], [], []
+        splat = forward_splat(seq, 0)
+        psnrs, psnr_cov, covs, lands, lands_sky, ref_cov = [], [], [], [], [], []
         for cam in seq.cameras(split="test"):
             if cam.exists_at(0):
                 img, gt = method.render(cam, 0), seq.rgb(cam, 0)
                 psnrs.append(_psnr(img, gt))
                 psnr_cov.append(_psnr(img, gt, cov[cam.id]))
+                ref_cov.append(_psnr((splat[cam.id] * 255).astype(np.float64), gt, cov[cam.id]))
                 covs.append(float(cov[cam.id].mean()))
                 lands.append(float(land[cam.id].mean()))
+                lands_sky.append(float((land[cam.id] | ~np.isfinite(seq.depth(cam, 0))).mean()))
         steps, per_iter = [], []
         last = {}
         for t in range(1, min(args.frames, seq.num_frames)):
@@ -121,7 +153,9 @@ def main(argv: list[str] | None = None) -> int:
         "preset": args.preset, "seed": args.seed, "iters": args.iters, "threads": torch.get_num_threads(),
         "init_s": round(init_s, 2), "init_stage_s": init_stats["stage_seconds"],
         "test_psnr_t0": round(statistics.mean(psnrs), 2), "test_psnr_covered_t0": round(statistics.mean(psnr_cov), 2),
-        "coverage_t0": round(statistics.mean(lands), 3), "coverage_same_surface_t0": round(statistics.mean(covs), 3),
+        "coverage_t0": round(statistics.mean(lands), 3), "coverage_with_sky_t0": round(statistics.mean(lands_sky), 3),
+        "coverage_same_surface_t0": round(statistics.mean(covs), 3),
+        "forward_splat_psnr_covered_t0": round(statistics.mean(ref_cov), 2),
         "step_s_mean": round(statistics.mean(steps), 3) if steps else None,
         "finetune_ms_per_iter": round(statistics.mean(per_iter), 1) if per_iter else None,
         "finetune_ms_per_iter_crop": round(min(crop_ms[1:] or crop_ms), 1),
@@ -129,8 +163,10 @@ def main(argv: list[str] | None = None) -> int:
         "gaussians": last.get("gaussians", init_stats["gaussians"]),
     }  # fmt: skip
     print(f"{args.preset} seed {args.seed}: t=0 init {res['init_s']} s; test PSNR t=0 {res['test_psnr_t0']} dB "
-          f"(coverage {100 * res['coverage_t0']:.1f} %; same-surface coverage "
-          f"{100 * res['coverage_same_surface_t0']:.1f} %, PSNR there {res['test_psnr_covered_t0']} dB); "
+          f"(coverage {100 * res['coverage_with_sky_t0']:.1f} % with sky, {100 * res['coverage_t0']:.1f} % without; "
+          f"same-surface coverage {100 * res['coverage_same_surface_t0']:.1f} %, PSNR there "
+          f"{res['test_psnr_covered_t0']} dB vs {res['forward_splat_psnr_covered_t0']} dB for the train pixels "
+          f"forward-splatted with GT depth); "
           f"step({args.iters} it) {res['step_s_mean']} s/frame = {res['finetune_ms_per_iter']} ms/it "
           f"(same frame, 10 iterations: crop windows {res['finetune_ms_per_iter_crop']} ms/it vs full views "
           f"{res['finetune_ms_per_iter_full']} ms/it, "

@@ -1,5 +1,5 @@
-"""Renderer benchmark: forward+backward time of the CPU backend vs the brute-force reference and a
-straightforward dense per-tile renderer, and peak memory at 320x180 / 50k Gaussians.
+"""Renderer benchmark: forward+backward time of the CPU backends (pure torch, compiled numba) vs the
+brute-force reference and a straightforward dense per-tile renderer, and peak memory at 320x180 / 50k Gaussians.
 
     python benchmarks/bench_render.py [--quick] [--reps 5]
 
@@ -53,7 +53,7 @@ def _time(fn, reps: int) -> tuple[float, float, float]:
 
 
 def _fwd_bwd(kind: str, params, vm, K, W, H, **kw):
-    """A closure running forward + backward of one renderer: "torch" (the CPU backend), "dense"
+    """A closure running forward + backward of one renderer: "torch" / "numba" (the CPU backends), "dense"
     (dense per-tile variant) or "brute" (every pixel x every Gaussian)."""
     from fastflowgs.render import rasterize
     from fastflowgs.render.reference import render_brute_force, render_dense_tiles
@@ -61,8 +61,8 @@ def _fwd_bwd(kind: str, params, vm, K, W, H, **kw):
     def run():
         for p in params:
             p.grad = None
-        if kind == "torch":
-            out = rasterize(*params, vm, K, W, H, backend="torch", **kw)
+        if kind in ("torch", "numba"):
+            out = rasterize(*params, vm, K, W, H, backend=kind, **kw)
             col, a, d = out.colors, out.alphas, out.depths
         elif kind == "dense":
             col, a, d = render_dense_tiles(*params, vm, K, W, H)
@@ -150,12 +150,13 @@ def main() -> int:
         sizes, counts = [(160, 90)], [2000, 10000]
     # one small scene where the brute-force reference can actually run within the budget
     cases = ([(160, 90, 300)] if (160, 90) in sizes else []) + [(W, H, N) for W, H in sizes for N in counts]
-    hdr = f"{'res':>8} {'N':>6} {'contrib/px':>10} {'torch ms (min)':>16} {'cpu ms':>7} {'dense ms':>10} {'x dense':>8} {'brute ms':>10} {'x brute':>8}"  # noqa: E501
+    hdr = f"{'res':>8} {'N':>6} {'contrib/px':>10} {'torch ms (min)':>16} {'cpu ms':>7} {'numba ms':>9} {'x torch':>8} {'dense ms':>10} {'x dense':>8} {'brute ms':>10} {'x brute':>8}"  # noqa: E501
     print(hdr)
     for W, H, N in cases:
         params, vm, K = make_scene(N, W, H)
         st = scene_stats(params, vm, K, W, H)
         med, mn, cpu = _time(_fwd_bwd("torch", params, vm, K, W, H), args.reps)
+        nmed, _, _ = _time(_fwd_bwd("numba", params, vm, K, W, H), args.reps)
         dense = "skipped"
         x_dense = "-"
         n_el = _dense_block_elements(params, vm, K, W, H)
@@ -179,6 +180,7 @@ def main() -> int:
             x_brute = f"~{1e3 * est / med:.0f}"
         print(
             f"{W}x{H:<4} {N:>6} {st['contributors_per_px']:>10.1f} {med:>9.1f} ({mn:>5.1f}) {cpu:>7.0f} "
+            f"{nmed:>9.1f} {med / nmed:>8.1f} "
             f"{dense:>10} {x_dense:>8} {brute:>10} {x_brute:>8}",
             flush=True,
         )

@@ -195,3 +195,71 @@ def init_from_points(points: np.ndarray, colors: np.ndarray, sh_degree: int = 1,
     logit = np.log(opacity / (1.0 - opacity))
     g = GaussianArrays(points, quats, np.repeat(np.log(s)[:, None], 3, axis=1), np.full(n, logit), sh)
     return GaussianSet.from_arrays(g, device=device, dtype=dtype, instance=instance)
+
+
+def rotmat_to_quat(R: np.ndarray) -> np.ndarray:
+    """Unit quaternions wxyz ``[N, 4]`` (w >= 0) of rotation matrices ``[N, 3, 3]`` (Shepperd's method)."""
+    R = np.asarray(R, np.float64)
+    assert R.ndim == 3 and R.shape[1:] == (3, 3), R.shape
+    tr = R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2]
+    cand = np.stack([tr, R[:, 0, 0], R[:, 1, 1], R[:, 2, 2]], -1)
+    pick = cand.argmax(-1)
+    q = np.empty((len(R), 4))
+    for k in range(4):
+        sel = pick == k
+        r = R[sel]
+        if k == 0:
+            s = 2 * np.sqrt(1 + tr[sel])
+            q[sel] = np.stack([s / 4, (r[:, 2, 1] - r[:, 1, 2]) / s, (r[:, 0, 2] - r[:, 2, 0]) / s,
+                               (r[:, 1, 0] - r[:, 0, 1]) / s], -1)
+        else:
+            i, j, m = k - 1, k % 3, (k + 1) % 3
+            s = 2 * np.sqrt(np.maximum(1 + r[:, i, i] - r[:, j, j] - r[:, m, m], 1e-12))
+            qq = np.empty((len(r), 4))
+            qq[:, 0] = (r[:, m, j] - r[:, j, m]) / s
+            qq[:, 1 + i] = s / 4
+            qq[:, 1 + j] = (r[:, j, i] + r[:, i, j]) / s
+            qq[:, 1 + m] = (r[:, m, i] + r[:, i, m]) / s
+            q[sel] = qq
+    q *= np.where(q[:, :1] < 0, -1.0, 1.0)
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def init_surfels(points: np.ndarray, colors: np.ndarray, normals: np.ndarray, rays: np.ndarray,
+                 footprint: np.ndarray, sh_degree: int = 1, *, instance: int = 0, opacity: float = 0.1,
+                 scale: float = 0.6, thickness: float = 0.1, max_stretch: float = 4.0,
+                 device: str | torch.device = "cpu", dtype: torch.dtype = torch.float32) -> GaussianSet:
+    """Flat Gaussians lying on the surface each back-projected pixel saw (a splat per pixel, no gaps).
+
+    points, colors [N, 3]; normals [N, 3] world unit normals (rows with |n| < 0.5 fall back to isotropic);
+    rays [N, 3] unit viewing directions (camera -> point); footprint [N] pixel size at the point's depth (m).
+    In the tangent plane the scale is ``scale * footprint`` across the ray and that divided by |cos| of the
+    incidence angle (at most ``max_stretch`` x) along it — the pixel's footprint on an oblique surface; along
+    the normal ``thickness`` x the smaller one."""
+    points = np.asarray(points, np.float64)
+    n = len(points)
+    assert colors.shape == points.shape == normals.shape == rays.shape and footprint.shape == (n,), (
+        points.shape, colors.shape, normals.shape, rays.shape, footprint.shape)
+    nrm = np.asarray(normals, np.float64)
+    ok = np.linalg.norm(nrm, axis=-1) > 0.5
+    nrm = np.where(ok[:, None], nrm / np.maximum(np.linalg.norm(nrm, axis=-1, keepdims=True), 1e-12), [0, 0, 1.0])
+    r = np.asarray(rays, np.float64)
+    cos = np.abs((r * nrm).sum(-1))
+    e1 = r - (r * nrm).sum(-1, keepdims=True) * nrm
+    len1 = np.linalg.norm(e1, axis=-1, keepdims=True)
+    alt = np.cross(nrm, np.where(np.abs(nrm[:, :1]) < 0.9, [[1.0, 0, 0]], [[0, 1.0, 0]]))  # ray along the normal
+    e1 = np.where(len1 > 1e-6, e1 / np.maximum(len1, 1e-12), alt / np.linalg.norm(alt, axis=-1, keepdims=True))
+    e2 = np.cross(nrm, e1)
+    R = np.stack([e1, e2, nrm], axis=-1)  # columns: the Gaussian's axes in world coordinates
+    s_across = scale * np.asarray(footprint, np.float64)
+    s_along = s_across / np.clip(cos, 1.0 / max_stretch, 1.0)
+    log_s = np.log(np.maximum(np.stack([s_along, s_across, thickness * s_across], -1), 1e-6))
+    iso = np.log(np.maximum(s_across, 1e-6))
+    log_s[~ok] = iso[~ok, None]
+    sh = np.zeros((n, num_sh_bases(sh_degree), 3))
+    sh[:, 0] = rgb_to_sh0(np.clip(np.asarray(colors, np.float64), 0.0, 1.0))
+    quats = rotmat_to_quat(R)
+    quats[~ok] = [1.0, 0, 0, 0]
+    logit = np.log(opacity / (1.0 - opacity))
+    g = GaussianArrays(points, quats, log_s, np.full(n, logit), sh)
+    return GaussianSet.from_arrays(g, device=device, dtype=dtype, instance=instance)

@@ -11,6 +11,7 @@ import functools
 import math
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 from monaco4d.metrics.ssim import SSIM_K1, SSIM_K2, SSIM_SIGMA, SSIM_WINDOW
@@ -34,12 +35,25 @@ def _band(n: int, size: int, sigma: float, dtype: torch.dtype, device: torch.dev
     return torch.where((d >= 0) & (d < size), w[d.clamp(0, size - 1)], torch.zeros((), dtype=dtype, device=device))
 
 
+BAND_MAX = 128  # image sides up to this are filtered by a banded matmul, longer ones by a 1-D convolution
+
+
 def _blur(x: Tensor, size: int = SSIM_WINDOW, sigma: float = SSIM_SIGMA) -> Tensor:
-    """Separable Gaussian blur of ``[B, C, H, W]`` with zero padding (same size), as two banded matmuls
-    (on CPU 1.5x faster than two grouped conv2d calls for the crop-window sizes of the streaming fit)."""
-    bh = _band(x.shape[-2], size, sigma, x.dtype, x.device)
-    bw = _band(x.shape[-1], size, sigma, x.dtype, x.device)
-    return bh @ x @ bw.T
+    """Separable Gaussian blur of ``[B, C, H, W]`` with zero padding (same size). Each axis is a banded matmul
+    when short (on CPU 1.3-1.5x faster than a grouped conv2d at the crop-window sizes of the streaming fit) and a
+    grouped 1-D convolution when long (the matmul's O(side) work per pixel loses there)."""
+    h, w = x.shape[-2:]
+    if w <= BAND_MAX:
+        x = x @ _band(w, size, sigma, x.dtype, x.device).T
+    else:
+        k = gaussian_window(size, sigma, dtype=x.dtype, device=x.device)
+        c = x.shape[1]
+        x = F.conv2d(x, k.view(1, 1, 1, size).expand(c, 1, 1, size), padding=(0, size // 2), groups=c)
+    if h <= BAND_MAX:
+        return _band(h, size, sigma, x.dtype, x.device) @ x
+    k = gaussian_window(size, sigma, dtype=x.dtype, device=x.device)
+    c = x.shape[1]
+    return F.conv2d(x, k.view(1, 1, size, 1).expand(c, 1, size, 1), padding=(size // 2, 0), groups=c)
 
 
 def ssim_map(pred: Tensor, gt: Tensor, data_range: float = 1.0) -> Tensor:

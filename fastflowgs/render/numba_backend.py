@@ -85,148 +85,220 @@ def _bin(m2d, cov2d, opac, radii, depth, N, W, H, ts):  # pragma: no cover - com
     rank = np.empty(CN, np.int64)
     for i in range(CN):
         rank[order[i]] = i
-    keys = np.empty(total, np.int64)
-    k = 0
+    # counting sort by tile, then each tile's short list by depth rank (parallel over tiles)
+    n_tiles = C * TY * TX
+    tile_start = np.zeros(n_tiles + 1, np.int64)
     for g in range(CN):
         if not live[g]:
             continue
         c = g // N
         for ty in range(box[g, 2] // ts, box[g, 3] // ts + 1):
             for tx in range(box[g, 0] // ts, box[g, 1] // ts + 1):
-                keys[k] = ((c * TY + ty) * TX + tx) * CN + rank[g]
-                k += 1
-    keys.sort()
-    n_tiles = C * TY * TX
-    row_gauss = np.empty(total, np.int64)
-    tile_start = np.zeros(n_tiles + 1, np.int64)
-    for i in range(total):
-        tile = keys[i] // CN
-        row_gauss[i] = order[keys[i] - tile * CN]
-        tile_start[tile + 1] += 1
+                tile_start[(c * TY + ty) * TX + tx + 1] += 1
     for t in range(n_tiles):
         tile_start[t + 1] += tile_start[t]
+    fill = tile_start[:-1].copy()
+    keys = np.empty(total, np.int64)
+    for g in range(CN):
+        if not live[g]:
+            continue
+        c = g // N
+        for ty in range(box[g, 2] // ts, box[g, 3] // ts + 1):
+            for tx in range(box[g, 0] // ts, box[g, 1] // ts + 1):
+                tile = (c * TY + ty) * TX + tx
+                keys[fill[tile]] = rank[g]
+                fill[tile] += 1
+    row_gauss = np.empty(total, np.int64)
+    _sort_tiles(keys, tile_start, order, row_gauss)
     return row_gauss, tile_start
+
+
+@njit(parallel=True, cache=True)
+def _sort_tiles(keys, tile_start, order, row_gauss):  # pragma: no cover - compiled
+    """Sort each tile's depth ranks in place and decode them to flat Gaussian indices."""
+    for t in prange(len(tile_start) - 1):
+        a, b = tile_start[t], tile_start[t + 1]
+        if b > a:
+            keys[a:b] = np.sort(keys[a:b])
+            for i in range(a, b):
+                row_gauss[i] = order[keys[i]]
+
+
+@njit(cache=True)
+def _reduce_rows(row_gauss, row_grad, n):  # pragma: no cover - compiled
+    """Sum per-(Gaussian, tile) gradient rows per Gaussian: [n, K] float64. Serial over rows (no atomics);
+    cheap next to the compositing."""
+    out = np.zeros((n, row_grad.shape[1]))
+    for r in range(len(row_gauss)):
+        g = row_gauss[r]
+        for k in range(row_grad.shape[1]):
+            out[g, k] += row_grad[r, k]
+    return out
 
 
 @njit(parallel=True, cache=True)
 def _forward(tile_start, row_gauss, m2d, con, op, lim, feats, N, C, H, W, ts,
              out_f, out_t, last, tk_i, tk_w):  # pragma: no cover - compiled
+    """Rows outer, the tile's pixels inner: each row's Gaussian is read once for the whole tile."""
     TX = (W + ts - 1) // ts
     TY = (H + ts - 1) // ts
     D = feats.shape[1]
     K = tk_i.shape[1]
+    P = ts * ts
     for tile in prange(C * TY * TX):
         s, e = tile_start[tile], tile_start[tile + 1]
         c = tile // (TX * TY)
         rem = tile - c * TX * TY
         ty = rem // TX
         tx = rem - ty * TX
-        for ly in range(ts):
-            py = ty * ts + ly
-            if py >= H:
+        pix = np.empty(P, np.int64)
+        cxp = np.empty(P)
+        cyp = np.empty(P)
+        T = np.ones(P)
+        lastr = np.full(P, s - 1, np.int64)
+        done = np.zeros(P, np.bool_)
+        acc = np.zeros((P, D))
+        fr = np.empty(D)
+        n_done = 0
+        for lane in range(P):
+            px, py = tx * ts + lane % ts, ty * ts + lane // ts
+            pix[lane] = (c * H + py) * W + px
+            cxp[lane], cyp[lane] = px + 0.5, py + 0.5
+            if px >= W or py >= H:
+                done[lane] = True
+                n_done += 1
+        for r in range(s, e):
+            if n_done == P:
                 break
-            for lx in range(ts):
-                px = tx * ts + lx
-                if px >= W:
-                    break
-                pix = (c * H + py) * W + px
-                T = 1.0
-                lastr = s - 1
-                cxp = px + 0.5
-                cyp = py + 0.5
-                for r in range(s, e):
-                    g = row_gauss[r]
-                    dx = m2d[g, 0] - cxp
-                    dy = m2d[g, 1] - cyp
-                    sig = 0.5 * (con[g, 0] * dx * dx + con[g, 2] * dy * dy) + con[g, 1] * dx * dy
-                    if sig < 0.0 or sig > lim[g]:  # lim: o exp(-sig) < 1/255 for sure, no exp needed
-                        continue
-                    a = op[g] * math.exp(-sig)
-                    if a > ALPHA_MAX:
-                        a = ALPHA_MAX
-                    if a < ALPHA_MIN:
-                        continue
-                    nT = T * (1.0 - a)
-                    if nT <= T_STOP:
-                        break
-                    w = a * T
-                    for d in range(D):
-                        out_f[pix, d] += w * feats[g, d]
-                    if K > 0 and w > tk_w[pix, K - 1]:  # strict: ties keep the front-most
-                        j = K - 1
-                        while j > 0 and tk_w[pix, j - 1] < w:
-                            tk_w[pix, j] = tk_w[pix, j - 1]
-                            tk_i[pix, j] = tk_i[pix, j - 1]
-                            j -= 1
-                        tk_w[pix, j] = w
-                        tk_i[pix, j] = g % N
-                    T = nT
-                    lastr = r
-                out_t[pix] = T
-                last[pix] = lastr
+            g = row_gauss[r]
+            mx, my = m2d[g, 0], m2d[g, 1]
+            ca, cb, cc = con[g, 0], con[g, 1], con[g, 2]
+            o, lm = op[g], lim[g]
+            for d in range(D):
+                fr[d] = feats[g, d]
+            for lane in range(P):
+                if done[lane]:
+                    continue
+                dx = mx - cxp[lane]
+                dy = my - cyp[lane]
+                sig = 0.5 * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
+                if sig < 0.0 or sig > lm:  # lm: o exp(-sig) < 1/255 for sure, no exp needed
+                    continue
+                a = o * math.exp(-sig)
+                if a > ALPHA_MAX:
+                    a = ALPHA_MAX
+                if a < ALPHA_MIN:
+                    continue
+                nT = T[lane] * (1.0 - a)
+                if nT <= T_STOP:
+                    done[lane] = True
+                    n_done += 1
+                    continue
+                w = a * T[lane]
+                for d in range(D):
+                    acc[lane, d] += w * fr[d]
+                p = pix[lane]
+                if K > 0 and w > tk_w[p, K - 1]:  # strict: ties keep the front-most
+                    j = K - 1
+                    while j > 0 and tk_w[p, j - 1] < w:
+                        tk_w[p, j] = tk_w[p, j - 1]
+                        tk_i[p, j] = tk_i[p, j - 1]
+                        j -= 1
+                    tk_w[p, j] = w
+                    tk_i[p, j] = g % N
+                T[lane] = nT
+                lastr[lane] = r
+        for lane in range(P):
+            if cxp[lane] < W and cyp[lane] < H:
+                p = pix[lane]
+                for d in range(D):
+                    out_f[p, d] = acc[lane, d]
+                out_t[p] = T[lane]
+                last[p] = lastr[lane]
 
 
 @njit(parallel=True, cache=True)
 def _backward(tile_start, row_gauss, m2d, con, op, lim, feats, C, H, W, ts,
               out_t, last, g_f, g_a, row_grad):  # pragma: no cover - compiled
+    """Back to front over the tile's rows, pixels inner; a row's gradient is summed over the tile in registers."""
     TX = (W + ts - 1) // ts
     TY = (H + ts - 1) // ts
     D = feats.shape[1]
+    P = ts * ts
     for tile in prange(C * TY * TX):
         s = tile_start[tile]
         c = tile // (TX * TY)
         rem = tile - c * TX * TY
         ty = rem // TX
         tx = rem - ty * TX
-        buf = np.zeros(D, np.float64)
-        for ly in range(ts):
-            py = ty * ts + ly
-            if py >= H:
-                break
-            for lx in range(ts):
-                px = tx * ts + lx
-                if px >= W:
-                    break
-                pix = (c * H + py) * W + px
-                T_final = out_t[pix]
-                T = T_final
-                ga = g_a[pix]
+        cxp = np.empty(P)
+        cyp = np.empty(P)
+        T = np.empty(P)
+        Tf = np.empty(P)
+        ga = np.empty(P)
+        gf = np.zeros((P, D))
+        buf = np.zeros((P, D))
+        lst = np.full(P, s - 1, np.int64)
+        r_max = s - 1
+        for lane in range(P):
+            px, py = tx * ts + lane % ts, ty * ts + lane // ts
+            cxp[lane], cyp[lane] = px + 0.5, py + 0.5
+            if px >= W or py >= H:
+                continue
+            p = (c * H + py) * W + px
+            T[lane] = Tf[lane] = out_t[p]
+            ga[lane] = g_a[p]
+            for d in range(D):
+                gf[lane, d] = g_f[p, d]
+            lst[lane] = last[p]
+            r_max = max(r_max, last[p])
+        loc = np.empty(6 + D)
+        fr = np.empty(D)
+        for r in range(r_max, s - 1, -1):
+            g = row_gauss[r]
+            mx, my = m2d[g, 0], m2d[g, 1]
+            ca, cb, cc = con[g, 0], con[g, 1], con[g, 2]
+            o, lm = op[g], lim[g]
+            for d in range(D):
+                fr[d] = feats[g, d]
+            for k in range(6 + D):
+                loc[k] = 0.0
+            for lane in range(P):
+                if r > lst[lane]:
+                    continue
+                dx = mx - cxp[lane]
+                dy = my - cyp[lane]
+                sig = 0.5 * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
+                if sig < 0.0 or sig > lm:
+                    continue
+                vis = math.exp(-sig)
+                a_raw = o * vis
+                a = ALPHA_MAX if a_raw > ALPHA_MAX else a_raw
+                if a < ALPHA_MIN:
+                    continue
+                ra = 1.0 / (1.0 - a)
+                T[lane] = T[lane] * ra  # transmittance in front of this Gaussian
+                w = a * T[lane]
+                v_a = Tf[lane] * ra * ga[lane]
                 for d in range(D):
-                    buf[d] = 0.0
-                cxp = px + 0.5
-                cyp = py + 0.5
-                for r in range(last[pix], s - 1, -1):
-                    g = row_gauss[r]
-                    dx = m2d[g, 0] - cxp
-                    dy = m2d[g, 1] - cyp
-                    ca, cb, cc = con[g, 0], con[g, 1], con[g, 2]
-                    sig = 0.5 * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
-                    if sig < 0.0 or sig > lim[g]:
-                        continue
-                    vis = math.exp(-sig)
-                    a_raw = op[g] * vis
-                    a = ALPHA_MAX if a_raw > ALPHA_MAX else a_raw
-                    if a < ALPHA_MIN:
-                        continue
-                    ra = 1.0 / (1.0 - a)
-                    T = T * ra  # transmittance in front of this Gaussian
-                    w = a * T
-                    v_a = T_final * ra * ga
-                    for d in range(D):
-                        gd = g_f[pix, d]
-                        fd = feats[g, d]
-                        row_grad[r, 6 + d] += w * gd
-                        v_a += (fd * T - buf[d] * ra) * gd
-                        buf[d] += fd * w
-                    if a_raw < ALPHA_MAX:  # clamped alphas pass no gradient (as the torch backend)
-                        v_s = -a_raw * v_a
-                        row_grad[r, 0] += v_s * (ca * dx + cb * dy)
-                        row_grad[r, 1] += v_s * (cb * dx + cc * dy)
-                        row_grad[r, 2] += 0.5 * v_s * dx * dx
-                        row_grad[r, 3] += v_s * dx * dy
-                        row_grad[r, 4] += 0.5 * v_s * dy * dy
-                        row_grad[r, 5] += vis * v_a
-
+                    gd = gf[lane, d]
+                    fd = fr[d]
+                    loc[6 + d] += w * gd
+                    v_a += (fd * T[lane] - buf[lane, d] * ra) * gd
+                    buf[lane, d] += fd * w
+                if a_raw < ALPHA_MAX:  # clamped alphas pass no gradient (as the torch backend)
+                    v_s = -a_raw * v_a
+                    loc[0] += v_s * (ca * dx + cb * dy)
+                    loc[1] += v_s * (cb * dx + cc * dy)
+                    loc[2] += 0.5 * v_s * dx * dx
+                    loc[3] += v_s * dx * dy
+                    loc[4] += 0.5 * v_s * dy * dy
+                    loc[5] += vis * v_a
+            for k in range(6 + D):
+                row_grad[r, k] = loc[k]
+        for r in range(r_max + 1, tile_start[tile + 1]):  # rows behind every pixel's last: no gradient
+            for k in range(6 + D):
+                row_grad[r, k] = 0.0
 
 # ====================================================================== fused EWA projection (projection.py's maths)
 @njit(cache=True, inline="always")
@@ -496,13 +568,12 @@ class _Raster(torch.autograd.Function):
         n_pix = C * H * W
         g_f = np.zeros((n_pix, D), feats.dtype) if g_f is None else _np(g_f).astype(feats.dtype, copy=False)
         g_a = np.zeros(n_pix, feats.dtype) if g_a is None else _np(g_a).astype(feats.dtype, copy=False)
-        row_grad = np.zeros((len(row_gauss), 6 + D), feats.dtype)  # one tile's pixels per row: float32 suffices
+        row_grad = np.empty((len(row_gauss), 6 + D), feats.dtype)  # every row is written; float32 suffices
         if len(row_gauss):
             with numba.parallel_chunksize(CHUNK):
                 _backward(tile_start, row_gauss, m2d, con, op, lim, feats, C, H, W, ts, ctx.out_t, ctx.last, g_f, g_a,
                           row_grad)
-        acc = torch.zeros(C * N, 6 + D, dtype=ctx.dtype)
-        acc.index_add_(0, torch.from_numpy(row_gauss), torch.from_numpy(row_grad))
+        acc = torch.from_numpy(_reduce_rows(row_gauss, row_grad, C * N)).to(ctx.dtype)
         return acc[:, 0:2], acc[:, 2:5], acc[:, 5], acc[:, 6:], None, None, None, None
 
 

@@ -47,20 +47,26 @@ def pixel_centres(height: int, width: int, stride: int = 1) -> np.ndarray:
 
 
 def backproject(cam, t: int, rgb: np.ndarray, depth: np.ndarray, select: np.ndarray, stride: int = 1,
-                max_depth: float = np.inf) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                max_depth: float = np.inf, normals: np.ndarray | None = None):
     """World points of the selected pixels with finite depth.
 
     rgb uint8 [H, W, 3], depth [H, W] z-depth (m), select bool [H, W] ->
-    (points [M, 3], colours [M, 3] in [0, 1], footprint [M] = pixel size in metres at that depth * stride)."""
+    (points [M, 3], colours [M, 3] in [0, 1], footprint [M] = pixel size in metres at that depth * stride);
+    with ``normals [H, W, 3]`` also (normals [M, 3], rays [M, 3] unit camera -> point)."""
     h, w = depth.shape
     assert rgb.shape == (h, w, 3) and select.shape == (h, w), (rgb.shape, depth.shape, select.shape)
     uv = pixel_centres(h, w, stride)
     d = depth[::stride, ::stride].astype(np.float64)
     keep = select[::stride, ::stride] & np.isfinite(d) & (d > 0) & (d < max_depth)
-    pts = cam.unproject(uv[keep], d[keep], t)
+    pts = np.asarray(cam.unproject(uv[keep], d[keep], t), np.float64)
     cols = rgb[::stride, ::stride][keep].astype(np.float64) / 255.0
     f = 0.5 * (cam.K(t)[0, 0] + cam.K(t)[1, 1])
-    return np.asarray(pts, np.float64), cols, d[keep] / f * stride
+    if normals is None:
+        return pts, cols, d[keep] / f * stride
+    assert normals.shape == (h, w, 3), (normals.shape, depth.shape)
+    rays = pts - np.asarray(cam.center(t), np.float64)[None]
+    rays /= np.maximum(np.linalg.norm(rays, axis=-1, keepdims=True), 1e-12)
+    return pts, cols, d[keep] / f * stride, normals[::stride, ::stride][keep].astype(np.float64), rays
 
 
 def subsample(n: int, max_points: int, rng: np.random.Generator) -> np.ndarray:
@@ -136,3 +142,4 @@ def load_cache(path: Path) -> dict | None:
     if not isinstance(obj, dict) or obj.get("format") != CACHE_FORMAT:
         raise InitCacheError(f"{path}: not a {CACHE_FORMAT} init cache; delete it to recompute")
     return obj["state"]
+

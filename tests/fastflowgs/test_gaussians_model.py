@@ -48,3 +48,47 @@ def test_finest_observations_drops_coarse_duplicates_only():
     foot = np.concatenate([np.full(400, 0.05), [0.4, 0.4]])
     keep = finest_observations(pts, foot)
     assert keep[:400].all() and not keep[400] and keep[401]
+
+
+def test_rotmat_to_quat_matches_scipy_and_the_renderer():
+    from scipy.spatial.transform import Rotation
+
+    from fastflowgs.gaussians.model import rotmat_to_quat
+    from fastflowgs.render.projection import quat_to_rotmat
+
+    R = Rotation.random(500, random_state=3)
+    q = rotmat_to_quat(R.as_matrix())
+    want = R.as_quat()[:, [3, 0, 1, 2]]
+    want *= np.sign(want[:, :1])
+    np.testing.assert_allclose(q, want, atol=1e-12)
+    back = quat_to_rotmat(torch.tensor(q)).numpy()
+    np.testing.assert_allclose(back, R.as_matrix(), atol=1e-12)
+
+
+def test_surfels_lie_in_the_tangent_plane_with_the_pixel_footprint():
+    from fastflowgs.gaussians.model import init_surfels
+    from fastflowgs.render.projection import covariance_3d
+
+    rng = np.random.default_rng(4)
+    n = 64
+    normals = rng.normal(size=(n, 3))
+    normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
+    rays = rng.normal(size=(n, 3))
+    rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
+    foot = rng.random(n) + 0.1
+    normals[0] = 0.0  # no normal (e.g. a layer without one): isotropic
+    gs = init_surfels(rng.normal(size=(n, 3)), rng.random((n, 3)), normals, rays, foot, scale=0.5, thickness=0.1,
+                      max_stretch=4.0, dtype=torch.float64)
+    cov = covariance_3d(gs.params["quats"], gs.scales()).numpy()
+    for i in range(1, n):
+        nrm, r = normals[i], rays[i]
+        cos = abs(nrm @ r)
+        across = 0.5 * foot[i]
+        assert np.isclose(nrm @ cov[i] @ nrm, (0.1 * across) ** 2, rtol=1e-9)  # thin along the normal
+        e1 = r - (r @ nrm) * nrm
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(nrm, e1)
+        assert np.isclose(e2 @ cov[i] @ e2, across**2, rtol=1e-9)  # the footprint across the ray
+        along = across / np.clip(cos, 0.25, 1.0)  # stretched along the ray on an oblique surface, at most 4x
+        assert np.isclose(e1 @ cov[i] @ e1, along**2, rtol=1e-9)
+    np.testing.assert_allclose(cov[0], np.eye(3) * (0.5 * foot[0]) ** 2, rtol=1e-9)

@@ -22,15 +22,16 @@ from fastflowgs.render import rasterize
 from monaco4d.cameras import intrinsics_from_hfov, look_at
 
 
-def test_ssim_matches_skimage():
+@pytest.mark.parametrize("shape", [(2, 30, 41, 3), (1, 140, 37, 3), (1, 20, 150, 3)])  # band / conv per axis
+def test_ssim_matches_skimage(shape):
     from skimage.metrics import structural_similarity
 
     rng = np.random.default_rng(3)
-    a = rng.random((2, 30, 41, 3))
+    a = rng.random(shape)
     b = np.clip(a + rng.normal(0, 0.1, a.shape), 0, 1)
     got = ssim(torch.tensor(a), torch.tensor(b))
     want = np.mean([structural_similarity(a[i], b[i], gaussian_weights=True, sigma=1.5, use_sample_covariance=False,
-                                          data_range=1.0, channel_axis=-1) for i in range(2)])
+                                          data_range=1.0, channel_axis=-1) for i in range(shape[0])])
     assert abs(float(got) - want) < 1e-6
     assert float(ssim(torch.tensor(a), torch.tensor(a))) == pytest.approx(1.0, abs=1e-9)
 

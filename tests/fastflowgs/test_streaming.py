@@ -186,3 +186,49 @@ def test_bad_config_is_one_clear_error():
     if not torch.cuda.is_available():
         with pytest.raises(MethodConfigError, match="CUDA"):
             GaussianStreamingMethod({}, device="cuda")
+
+
+def test_static_surfels_lie_on_the_train_views_surfaces(seq, tmp_path):
+    """Static Gaussians start flat in the plane of the normal their pixel saw; without normals, isotropic."""
+    from fastflowgs.render.projection import quat_to_rotmat
+
+    cfg = {**FAST, "static_init_iters": 0, "dynamic_init_iters": 0, "init_frame_iters": 0, "init_cache": "off"}
+    m = GaussianStreamingMethod(cfg)
+    m.initialize(DataGate(seq).view)
+    s = m.static.scales().detach()
+    R = quat_to_rotmat(m.static.params["quats"].detach())
+    thin = R[:, :, 2]  # the third axis (scale 0.1x the others) is the surfel normal
+    assert torch.allclose(s[:, 2], 0.1 * s[:, 1], rtol=1e-4)
+    # the normal each surfel was given: look it up in the train view that sees its centre best
+    pts = m.static.params["means"].detach().numpy().astype(np.float64)
+    hits, agree = 0, 0
+    for cam in [c for c in seq.cameras(split="train") if c.exists_at(0)]:
+        uv, z = cam.project(pts, 0)
+        u, v = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
+        ok = (z > 0) & (u >= 0) & (v >= 0) & (u < cam.width) & (v < cam.height)
+        d = seq.depth(cam, 0)
+        ok[ok] &= np.abs(d[v[ok], u[ok]] - z[ok]) < 1e-3 * z[ok]  # the centre is the surface this pixel shows
+        n = seq.normals(cam, 0)[v[ok], u[ok]].astype(np.float64)
+        cos = np.abs((n * thin[torch.as_tensor(ok)].numpy()).sum(-1))
+        hits += int(ok.sum())
+        agree += int((cos > 0.99).sum())
+    assert hits > 100 and agree / hits > 0.95
+
+    iso = GaussianStreamingMethod({**cfg, "static_surfels": False})
+    iso.initialize(DataGate(seq).view)
+    si = iso.static.scales().detach()
+    assert torch.allclose(si[:, 0], si[:, 2]) and torch.allclose(si[:, 0], si[:, 1])
+
+
+def test_static_init_without_normals_falls_back_to_isotropic(tiny_root, tmp_path):
+    import shutil
+
+    root = tmp_path / "root"
+    shutil.copytree(tiny_root, root)
+    seq = Dataset(root)[0]
+    shutil.rmtree(seq.path / "normal")
+    cfg = {**FAST, "static_init_iters": 0, "dynamic_init_iters": 0, "init_frame_iters": 0, "init_cache": "off"}
+    m = GaussianStreamingMethod(cfg)
+    m.initialize(DataGate(Dataset(root)[0]).view)
+    s = m.static.scales().detach()
+    assert len(s) > 100 and torch.allclose(s[:, 0], s[:, 2])
