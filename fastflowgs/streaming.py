@@ -101,6 +101,7 @@ DEFAULT_CONFIG: dict = {
     "psnr_threshold": None,  # dB: log the finetune iterations / seconds until the train-view PSNR first reaches it
     "crop_margin": 6,  # px around the dynamic layer's screen box
     "views_per_iter": 4,  # train views rendered per finetune iteration (random subset when more; 0 = all)
+    "bucket_ratio": 2.0,  # views whose crop boxes differ more than this in area go to different size buckets (0: one)
     "crop": True,  # False: the dynamic layer is rendered over the full train views (the reference for the benchmark)
     "sky_size": [16, 32],  # skybox texture rows, columns (equirectangular)
     "sky_lr": 0.05,
@@ -112,7 +113,7 @@ INIT_KEYS = ("seed", "sh_degree", "static_stride", "static_max_points", "static_
              "dynamic_max_points",
              "dynamic_init_iters", "dynamic_batch", "dynamic_opacity", "alpha_weight", "init_frame_iters",
              "scale_reg", "max_aniso", "densify_every", "grow_grad2d", "max_dynamic", "means_lr_final",
-             "crop_margin", "crop", "views_per_iter", "sky_size", "sky_lr")
+             "crop_margin", "crop", "views_per_iter", "bucket_ratio", "sky_size", "sky_lr")
 
 
 class MethodConfigError(Monaco4DError):
@@ -604,9 +605,10 @@ class GaussianStreamingMethod:
             groups.setdefault(c.size, []).append(c)
         return [groups[k] for k in sorted(groups)]
 
-    def _crop_windows(self, cams: list, t: int) -> tuple[list, list[Window]]:
-        """Views where the dynamic layer or a foreground mask appears at t and one common-size window per view
-        covering the foreground mask and the dynamic Gaussians' screen footprint (3-sigma)."""
+    def _crop_windows(self, cams: list, t: int) -> tuple[list, list[tuple[int, int, int, int]]]:
+        """Views where the dynamic layer or a foreground mask appears at t and per view the box (x0, y0, x1, y1)
+        covering the foreground mask and the dynamic Gaussians' screen footprint (3-sigma); full views with
+        ``crop`` off."""
         pts = self.dynamic_means().cpu().numpy().astype(np.float64)
         r3 = 3 * self.dynamic.scales().detach().max(-1).values.cpu().numpy().astype(np.float64)
         boxes, keep = [], []
@@ -632,67 +634,102 @@ class GaussianStreamingMethod:
             return [], []
         if not self.config["crop"]:
             boxes = [(0, 0, c.width, c.height) for c in keep]
-        return keep, common_windows(boxes, [c.width for c in keep], [c.height for c in keep],
-                                    margin=self.config["crop_margin"] if self.config["crop"] else 0)
+        return keep, boxes
 
-    def _crop_batch(self, t: int):
-        """The train views at t cropped to their windows, or None when the dynamic layer is nowhere:
-        (viewmats [C,4,4], Ks [C,3,3], w, h, gt [C,h,w,3], fg [C,h,w] bool, static (color, alpha, depth, sky))."""
-        cams, wins = self._crop_windows(self.train_cameras(t), t)
+    def _crop_batch(self, t: int) -> list[dict] | None:
+        """The train views at t cropped to windows, in size buckets, or None when the dynamic layer is nowhere.
+
+        Views are sorted by box area and cut into buckets whose areas differ at most ``bucket_ratio``x (a bucket
+        holds at least ``views_per_iter`` views); the views of a bucket share one window size, so one batched
+        render serves any subset of them, and small cars are not rendered at the size of the biggest (onboard
+        views the car fills beside trackside views where it is a few pixels). Each bucket: ``cams``, ``vm``
+        [C,4,4], ``ks`` [C,3,3], ``w``, ``h``, ``gt`` [C,h,w,3], ``fg`` [C,h,w] bool, ``static`` (color, alpha,
+        depth, sky)."""
+        cams, boxes = self._crop_windows(self.train_cameras(t), t)
         if not cams:
             return None
-        vm, ks = camera_tensors(cams, [t] * len(cams), wins, self.device, self.dtype)
-        pairs = list(zip(cams, wins, strict=True))
-        gt = torch.stack([win.slice(self.image(c, t)) for c, win in pairs])
-        fg = torch.as_tensor(np.stack([win.slice(self.foreground(c, t)[..., None])[..., 0] for c, win in pairs]),
-                             device=self.device)
-        st = [self._static_window(c, t, win) for c, win in pairs]
-        static = tuple(torch.stack([s[k] for s in st]) for k in ("color", "alpha", "depth", "sky"))
-        return vm, ks, wins[0].w, wins[0].h, gt, fg, static
+        area = [(b[2] - b[0]) * (b[3] - b[1]) for b in boxes]
+        order = sorted(range(len(cams)), key=lambda i: -area[i])
+        per_iter, ratio = max(self.config["views_per_iter"], 1), float(self.config["bucket_ratio"])
+        buckets: list[list[int]] = [[]]
+        for i in order:
+            b = buckets[-1]
+            if b and len(b) >= per_iter and ratio > 0 and area[i] * ratio < area[b[0]]:
+                buckets.append([])
+            buckets[-1].append(i)
+        margin = self.config["crop_margin"] if self.config["crop"] else 0
+        groups = []
+        for idx in buckets:
+            bc = [cams[i] for i in idx]
+            wins = common_windows([boxes[i] for i in idx], [c.width for c in bc], [c.height for c in bc],
+                                  margin=margin)
+            vm, ks = camera_tensors(bc, [t] * len(bc), wins, self.device, self.dtype)
+            pairs = list(zip(bc, wins, strict=True))
+            gt = torch.stack([win.slice(self.image(c, t)) for c, win in pairs])
+            fg = torch.as_tensor(np.stack([win.slice(self.foreground(c, t)[..., None])[..., 0] for c, win in pairs]),
+                                 device=self.device)
+            st = [self._static_window(c, t, win) for c, win in pairs]
+            static = tuple(torch.stack([x[k] for x in st]) for k in ("color", "alpha", "depth", "sky"))
+            groups.append({"cams": bc, "vm": vm, "ks": ks, "w": wins[0].w, "h": wins[0].h, "gt": gt, "fg": fg,
+                           "static": static})
+        return groups
+
+    @staticmethod
+    def _render_group(gs: GaussianSet, g: dict, rows: Tensor | slice = slice(None)):
+        """(RenderOutput, composite [c,h,w,3]) of the views ``rows`` of one bucket."""
+        out = render_layer(gs, g["vm"][rows], g["ks"][rows], g["w"], g["h"])
+        st_c, st_a, st_d, sky = (x[rows] for x in g["static"])
+        return out, composite_layers(out.colors, out.alphas, layer_depth(out), st_c, st_a, st_d, sky)
+
+    @staticmethod
+    def _pooled_psnr(groups: list[dict], comps: list[Tensor], mask: bool = False) -> float:
+        """PSNR over every view of every bucket (over their foreground masks with ``mask``), pixels pooled."""
+        pred = torch.cat([c.detach().clamp(0, 1).reshape(-1, 3) for c in comps])[None, None]
+        gt = torch.cat([g["gt"].reshape(-1, 3) for g in groups])[None, None]
+        m = torch.cat([g["fg"].reshape(-1) for g in groups])[None, None] if mask else None
+        return psnr(pred, gt, m)
 
     def _finetune(self, t: int, iters: int) -> dict:
-        """``iters`` Adam steps of the dynamic layer on the train views at t (crop windows, cached static layer)."""
-        batch = self._crop_batch(t)
-        if batch is None or len(self.dynamic) == 0:
+        """``iters`` Adam steps of the dynamic layer on the train views at t (crop windows, cached static layer).
+
+        An iteration renders up to ``views_per_iter`` random views of one bucket (chosen with probability
+        proportional to its size, so every view is drawn equally often)."""
+        groups = self._crop_batch(t)
+        if groups is None or len(self.dynamic) == 0:
             return {"loss": float("nan"), "psnr_train": float("nan"), "mpsnr_train": float("nan")}
-        vm, ks, w, h, gt, fg, (st_c, st_a, st_d, sky) = batch
         opt = self.dyn_opt
         lr0 = opt.lr("means")
         opt.schedules["means"] = exponential_lr(lr0, lr0 * self.config["means_lr_final"], max(iters - 1, 1))
         strategy = self._strategy(iters)
-        comp, loss = None, torch.zeros(())
+        loss = torch.zeros(())
         thr = self.config.get("psnr_threshold")
         reached, reached_s, t_start = None, None, time.perf_counter()
-        n_views, per_iter = vm.shape[0], self.config["views_per_iter"]
+        sizes = torch.tensor([len(g["cams"]) for g in groups], dtype=torch.float64)
+        per_iter = self.config["views_per_iter"]
         for it in range(iters):
-            if per_iter and n_views > per_iter:  # a random subset of the views per iteration (3DGS: one)
-                sel = torch.randperm(n_views, generator=self.gen)[:per_iter].to(self.device)
-            else:
-                sel = slice(None)
-            out = render_layer(opt.gs, vm[sel], ks[sel], w, h)
+            gi = 0 if len(groups) == 1 else int(torch.multinomial(sizes, 1, generator=self.gen))
+            g = groups[gi]
+            n = len(g["cams"])
+            rows = torch.randperm(n, generator=self.gen)[:per_iter] if per_iter and n > per_iter else slice(None)
+            out, comp = self._render_group(opt.gs, g, rows)
             strategy.step_pre_backward(out)
-            comp = composite_layers(out.colors, out.alphas, layer_depth(out), st_c[sel], st_a[sel], st_d[sel],
-                                    sky[sel])
-            if thr is not None and reached is None and psnr(comp.detach().clamp(0, 1), gt[sel]) >= thr:
+            if thr is not None and reached is None and psnr(comp.detach().clamp(0, 1), g["gt"][rows]) >= thr:
                 reached, reached_s = it, time.perf_counter() - t_start  # `it` updates were needed (#iters)
-            region = fg[sel] | (out.alphas[..., 0].detach() > 0.05)
-            loss = photometric_loss(comp, gt[sel], region) + self._scale_penalty(opt.gs)
+            region = g["fg"][rows] | (out.alphas[..., 0].detach() > 0.05)
+            loss = photometric_loss(comp, g["gt"][rows], region) + self._scale_penalty(opt.gs)
             opt.zero_grad()
             loss.backward()
-            self._count(strategy.step_post_backward(opt, out, it, w, h, generator=self.gen))
+            self._count(strategy.step_post_backward(opt, out, it, g["w"], g["h"], generator=self.gen))
             opt.step(it)
         opt.schedules.pop("means")
-        for g in opt.opt.param_groups:  # the next frame restarts from the base rate
-            if g["name"] == "means":
-                g["lr"] = lr0
+        for pg in opt.opt.param_groups:  # the next frame restarts from the base rate
+            if pg["name"] == "means":
+                pg["lr"] = lr0
         self.dynamic = opt.gs
-        if comp is None or comp.shape[0] != n_views:  # no iteration, or the last one saw a subset of the views
-            with torch.no_grad():
-                out = render_layer(self.dynamic, vm, ks, w, h)
-                comp = composite_layers(out.colors, out.alphas, layer_depth(out), st_c, st_a, st_d, sky)
-        comp = comp.detach().clamp(0, 1)
-        ev = {"loss": float(loss.detach()) if iters else float("nan"), "psnr_train": psnr(comp, gt),
-              "mpsnr_train": psnr(comp, gt, fg)}
+        with torch.no_grad():
+            comps = [self._render_group(self.dynamic, g)[1] for g in groups]
+        ev = {"loss": float(loss.detach()) if iters else float("nan"), "psnr_train": self._pooled_psnr(groups, comps),
+              "mpsnr_train": self._pooled_psnr(groups, comps, mask=True)}
         if thr is not None:
             ev["iters_to_threshold"], ev["seconds_to_threshold"] = reached, reached_s  # None: not reached
         return ev
@@ -736,15 +773,18 @@ class GaussianStreamingMethod:
 
     @torch.no_grad()
     def _evaluate_train(self, t: int) -> dict:
-        batch = self._crop_batch(t)
-        if batch is None:
+        groups = self._crop_batch(t)
+        if groups is None:
             return {"loss": float("nan"), "psnr_train": float("nan"), "mpsnr_train": float("nan")}
-        vm, ks, w, h, gt, fg, (st_c, st_a, st_d, sky) = batch
-        out = render_layer(self.dynamic, vm, ks, w, h)
-        comp = composite_layers(out.colors, out.alphas, layer_depth(out), st_c, st_a, st_d, sky).clamp(0, 1)
-        region = fg | (out.alphas[..., 0] > 0.05)
-        return {"loss": float(photometric_loss(comp, gt, region)), "psnr_train": psnr(comp, gt),
-                "mpsnr_train": psnr(comp, gt, fg)}
+        outs = [self._render_group(self.dynamic, g) for g in groups]
+        comps = [comp.clamp(0, 1) for _, comp in outs]
+        # the loss pooled over buckets: each bucket's loss weighted by its loss pixels
+        regions = [g["fg"] | (out.alphas[..., 0] > 0.05) for g, (out, _) in zip(groups, outs, strict=True)]
+        n_px = [float(r.sum()) for r in regions]
+        losses = [float(photometric_loss(c, g["gt"], r)) for c, g, r in zip(comps, groups, regions, strict=True)]
+        loss = sum(v * n for v, n in zip(losses, n_px, strict=True)) / max(sum(n_px), 1.0)
+        return {"loss": loss, "psnr_train": self._pooled_psnr(groups, comps),
+                "mpsnr_train": self._pooled_psnr(groups, comps, mask=True)}
 
     def _forget_images(self, t: int) -> None:
         """Keep frames t and t - 1 (predict(t + 1) reads frame t)."""
