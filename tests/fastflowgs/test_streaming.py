@@ -232,3 +232,24 @@ def test_static_init_without_normals_falls_back_to_isotropic(tiny_root, tmp_path
     m.initialize(DataGate(Dataset(root)[0]).view)
     s = m.static.scales().detach()
     assert len(s) > 100 and torch.allclose(s[:, 0], s[:, 2])
+
+
+def test_crop_buckets_group_views_of_similar_box_area(seq, cache_dir):
+    m = GaussianStreamingMethod({**FAST, "init_cache": str(cache_dir), "views_per_iter": 1, "bucket_ratio": 2.0})
+    gate = DataGate(seq)
+    m.initialize(gate.view)
+    gate.set_frame(1)
+    cams, boxes = m._crop_windows(m.train_cameras(1), 1)
+    area = {c.id: (b[2] - b[0]) * (b[3] - b[1]) for c, b in zip(cams, boxes, strict=True)}
+    groups = m._crop_batch(1)
+    ids = [c.id for g in groups for c in g["cams"]]
+    assert sorted(ids) == sorted(area) and len(ids) == len(set(ids))  # every view exactly once
+    for g in groups:
+        a = [area[c.id] for c in g["cams"]]
+        assert max(a) <= 2.0 * min(a) or len(a) == 1
+        assert g["gt"].shape[1:3] == (g["h"], g["w"]) and g["vm"].shape[0] == len(g["cams"])
+    assert [max(area[c.id] for c in g["cams"]) for g in groups] == sorted(
+        (max(area[c.id] for c in g["cams"]) for g in groups), reverse=True)
+    one = GaussianStreamingMethod({**FAST, "init_cache": str(cache_dir), "bucket_ratio": 0})
+    one.initialize(DataGate(seq).view)
+    assert len(one._crop_batch(0)) == 1
