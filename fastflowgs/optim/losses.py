@@ -56,20 +56,45 @@ def _blur(x: Tensor, size: int = SSIM_WINDOW, sigma: float = SSIM_SIGMA) -> Tens
     return F.conv2d(x, k.view(1, 1, size, 1).expand(c, 1, size, 1), padding=(size // 2, 0), groups=c)
 
 
+class _SSIMPerChannel(torch.autograd.Function):
+    """Per-channel SSIM map ``[B, C, H, W]`` of x (differentiable) against y, with the backward written out:
+    three blurs of the per-pixel derivatives instead of autograd through ~25 image-sized ops.
+
+    With m1 = blur(x), m2 = blur(x^2), m3 = blur(xy) (the filter is symmetric with zero padding, so it is its
+    own transpose): dL/dx = blur(g dS/dm1) + 2x blur(g dS/dm2) + y blur(g dS/dm3)."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor, y: Tensor, c1: float, c2: float) -> Tensor:  # type: ignore[override]
+        mx, my = _blur(x), _blur(y)
+        sxx = _blur(x * x) - mx * mx
+        syy = _blur(y * y) - my * my
+        sxy = _blur(x * y) - mx * my
+        a1, a2 = 2 * mx * my + c1, 2 * sxy + c2
+        b1, b2 = mx * mx + my * my + c1, sxx + syy + c2
+        s = (a1 * a2) / (b1 * b2)
+        ctx.save_for_backward(x, y, mx, my, a1, a2, b1, b2, s)
+        return s
+
+    @staticmethod
+    def backward(ctx, g: Tensor):  # type: ignore[override]
+        x, y, mx, my, a1, a2, b1, b2, s = ctx.saved_tensors
+        d = b1 * b2
+        dm1 = 2 * (my * a2 - my * a1) / d + 2 * mx * s * (1 / b2 - 1 / b1)
+        dm2 = -s / b2
+        dm3 = 2 * a1 / d
+        gx = _blur(g * dm1) + 2 * x * _blur(g * dm2) + y * _blur(g * dm3)
+        return gx, None, None, None
+
+
 def ssim_map(pred: Tensor, gt: Tensor, data_range: float = 1.0) -> Tensor:
     """Per-pixel SSIM ``[C, H, W]`` (mean over colour channels) of ``[C, H, W, 3]`` images.
 
     Population statistics from the normalised Gaussian window; differentiable in ``pred``."""
     assert pred.shape == gt.shape and pred.ndim == 4, (pred.shape, gt.shape)
     x = pred.permute(0, 3, 1, 2)
-    y = gt.permute(0, 3, 1, 2).to(pred.dtype)
+    y = gt.permute(0, 3, 1, 2).to(pred.dtype).detach()
     c1, c2 = (SSIM_K1 * data_range) ** 2, (SSIM_K2 * data_range) ** 2
-    mx, my = _blur(x), _blur(y)
-    sxx = _blur(x * x) - mx * mx
-    syy = _blur(y * y) - my * my
-    sxy = _blur(x * y) - mx * my
-    s = ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx * mx + my * my + c1) * (sxx + syy + c2))
-    return s.mean(dim=1)
+    return _SSIMPerChannel.apply(x, y, c1, c2).mean(dim=1)
 
 
 def ssim(pred: Tensor, gt: Tensor, crop_border: bool = True) -> Tensor:
