@@ -151,3 +151,14 @@ def test_two_view_toy_scene_fits_target():
         after = psnr(_render(opt.gs, vms, Ks).colors.clamp(0, 1), gt)
     assert before < 28.0
     assert after >= 35.0 and after - before >= 10.0, (before, after)
+
+
+@pytest.mark.parametrize("shape", [(2, 12, 17, 3), (1, 9, 140, 3)])  # banded matmul / convolution along W
+def test_ssim_map_backward_gradcheck(shape):
+    from fastflowgs.optim.losses import ssim_map
+
+    g = torch.Generator().manual_seed(5)
+    a = torch.rand(shape, generator=g, dtype=torch.float64, requires_grad=True)
+    b = torch.rand(shape, generator=g, dtype=torch.float64)
+    w = torch.rand(shape[:3], generator=g, dtype=torch.float64)
+    assert torch.autograd.gradcheck(lambda x: (ssim_map(x, b) * w).sum(), (a,), eps=1e-6, atol=1e-7, rtol=1e-5)
