@@ -30,25 +30,39 @@ import numpy as np
 import torch
 
 
+def train_points(seq, t: int = 0, static_only: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Every train pixel with finite GT depth at t (only static-mask ones with ``static_only``), back-projected:
+    (points [M, 3], colours [M, 3] in [0, 1])."""
+    pts, cols = [], []
+    for c in seq.cameras(split="train"):
+        if not c.exists_at(t):
+            continue
+        d = seq.depth(c, t)
+        sel = np.isfinite(d) & (seq.mask(c, t) == 0) if static_only else np.isfinite(d)
+        v, u = np.nonzero(sel)
+        pts.append(c.unproject(np.stack([u + 0.5, v + 0.5], -1), d[v, u], t))
+        cols.append(seq.rgb(c, t)[v, u].astype(np.float64) / 255.0)
+    return np.concatenate(pts), np.concatenate(cols)
+
+
+def _landing(c, pts: np.ndarray, t: int):
+    """Integer pixel (u, v) and depth z of the points that land inside test camera c, and which did."""
+    uv, z = c.project(pts, t)
+    u, v = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
+    ok = (z > 0) & (u >= 0) & (v >= 0) & (u < c.width) & (v < c.height)
+    return u[ok], v[ok], z[ok], ok
+
+
 def coverage_masks(seq, t: int = 0, tol: float | None = None) -> dict[str, np.ndarray]:
     """Per test camera at t, bool [H, W]: pixels onto which a train pixel forward-splats with its GT depth
     (with ``tol``: only where the splatted point's depth is within ``tol`` (relative) of the test view's GT depth,
     i.e. the same surface and not an occluded one)."""
-    trains = [c for c in seq.cameras(split="train") if c.exists_at(t)]
-    pts = []
-    for c in trains:
-        d = seq.depth(c, t)
-        v, u = np.nonzero(np.isfinite(d))
-        pts.append(c.unproject(np.stack([u + 0.5, v + 0.5], -1), d[v, u], t))
-    pts = np.concatenate(pts)
+    pts, _ = train_points(seq, t)
     out = {}
     for c in seq.cameras(split="test"):
         if not c.exists_at(t):
             continue
-        uv, z = c.project(pts, t)
-        u, v = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
-        ok = (z > 0) & (u >= 0) & (v >= 0) & (u < c.width) & (v < c.height)
-        u, v, z = u[ok], v[ok], z[ok]
+        u, v, z, _ = _landing(c, pts, t)
         ok = np.ones(len(u), bool)
         if tol is not None:
             gt = seq.depth(c, t)
@@ -62,25 +76,15 @@ def coverage_masks(seq, t: int = 0, tol: float | None = None) -> dict[str, np.nd
 def forward_splat(seq, t: int = 0) -> dict[str, np.ndarray]:
     """Per test camera at t, float [H, W, 3] in [0, 1]: the train views' static pixels forward-splatted with their
     GT depth, nearest point per pixel (0 where nothing lands)."""
-    pts, cols = [], []
-    for c in seq.cameras(split="train"):
-        if not c.exists_at(t):
-            continue
-        d = seq.depth(c, t)
-        v, u = np.nonzero(np.isfinite(d) & (seq.mask(c, t) == 0))
-        pts.append(c.unproject(np.stack([u + 0.5, v + 0.5], -1), d[v, u], t))
-        cols.append(seq.rgb(c, t)[v, u].astype(np.float64) / 255.0)
-    pts, cols = np.concatenate(pts), np.concatenate(cols)
+    pts, cols = train_points(seq, t, static_only=True)
     out = {}
     for c in seq.cameras(split="test"):
         if not c.exists_at(t):
             continue
-        uv, z = c.project(pts, t)
-        u, v = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
-        ok = (z > 0) & (u >= 0) & (v >= 0) & (u < c.width) & (v < c.height)
-        order = np.argsort(-z[ok])  # farthest first, so the nearest point is written last
+        u, v, z, ok = _landing(c, pts, t)
+        order = np.argsort(-z)  # farthest first, so the nearest point is written last
         img = np.zeros((c.height, c.width, 3))
-        img[v[ok][order], u[ok][order]] = cols[ok][order]
+        img[v[order], u[order]] = cols[ok][order]
         out[c.id] = img
     return out
 

@@ -44,6 +44,7 @@ FASTFLOWGS_DEFAULTS: dict = {
     "max_angle_deg": 25.0,  # collinearity filter of the triangulation (None / 0: off)
     "validation_tolerance": 2,  # "fewer than V - 2 views inside the mask -> invalid"
     "untriangulated_follow": True,  # untriangulated Gaussians take their instance's median displacement
+    "single_view": True,  # seen moving in one view only: along the horizontal plane to that ray (a departure)
     "densify_ratio": 2.0,  # tr Sigma above this x the median -> densified
     "densify_max_fraction": 0.05,  # at most this share of the candidates per frame
 }
@@ -80,6 +81,7 @@ class FastFlowGS(GaussianStreamingMethod):
         self.use_kalman = _flag(cfg, "kalman")
         self.use_densify = _flag(cfg, "uncertainty_densify")
         self.follow = _flag(cfg, "untriangulated_follow")
+        self.single_view = _flag(cfg, "single_view")
         if not isinstance(cfg["top_k"], int) or isinstance(cfg["top_k"], bool) or cfg["top_k"] < 1:
             raise MethodConfigError(f"config 'top_k' must be a positive integer, got {cfg['top_k']!r}")
         angle = cfg["max_angle_deg"]
@@ -131,7 +133,7 @@ class FastFlowGS(GaussianStreamingMethod):
         inst = self.dynamic.instance.long()
         pred = predict_motion(means, P, inst, groups, self.q_prev, kalman=self.use_kalman,
                               max_angle_deg=self.max_angle, tolerance=int(self.config["validation_tolerance"]),
-                              untriangulated_follow=self.follow)
+                              untriangulated_follow=self.follow, single_view=self.single_view)
         sec.update(pred.seconds)
         self.set_dynamic_means(pred.means.to(self.dtype))
         self.dynamic.params[COV_KEY] = pred.cov.to(self.dtype)

@@ -16,7 +16,7 @@ from torch import Tensor
 
 from .association import associate
 from .fusion import FusionResult, fuse, process_noise
-from .triangulation import MAX_ANGLE_DEG, triangulate
+from .triangulation import MAX_ANGLE_DEG, single_view_horizontal, triangulate
 from .validation import identify_dynamic, invalid_fallback, mask_counts, validate_counts
 
 
@@ -30,6 +30,7 @@ class MotionPrediction:
     valid: Tensor  # [N] bool: passed the mask validation at t
     q: float  # process-noise std q_t (m)
     seconds: dict[str, float] = field(default_factory=dict)  # association, triangulation, fusion, validation
+    single_view: Tensor | None = None  # [N] bool: moved by the one-view horizontal fallback
 
     def stats(self, level_names: list[str]) -> dict:
         """Per-frame log entries: counts per level, q_t, covariance statistics."""
@@ -39,6 +40,7 @@ class MotionPrediction:
             "dynamic_gaussians": int(self.dynamic.sum()),
             "triangulated": {n: int(self.triangulated[i].sum()) for i, n in enumerate(level_names)},
             "fused": int(ok.sum()),
+            "single_view": int(self.single_view.sum()) if self.single_view is not None else 0,
             "invalid": int((~self.valid).sum()),
             "q_t": self.q,
             "cov_trace_median": float(tr[ok].median()) if bool(ok.any()) else float("nan"),
@@ -97,12 +99,15 @@ def predict_motion(
     max_angle_deg: float | None = MAX_ANGLE_DEG,
     tolerance: int = 2,
     untriangulated_follow: bool = True,
+    single_view: bool = True,
 ) -> MotionPrediction:
     """Steps 1 and 3-6 of Alg. 1 for all dynamic Gaussians of all instances at once.
 
     Invalid Gaussians (and, with `untriangulated_follow`, those no level triangulated) take their
     instance's median displacement (validation.invalid_fallback); with it off, untriangulated
-    Gaussians stay at their t-1 position as in the paper's temporal term.
+    Gaussians stay at their t-1 position as in the paper's temporal term. With `single_view`, a dynamic
+    Gaussian no level triangulated but seen moving in one view moves along the horizontal plane to that view's
+    ray (triangulation.single_view_horizontal) before the mask validation.
     """
     N = means.shape[0]
     assert means.shape == (N, 3) and cov.shape == (N, 3, 3) and instance_ids.shape == (N,)
@@ -136,6 +141,11 @@ def predict_motion(
         fr = _average_levels(means, cov, tri.means, tri.cov, tri.ok, q)
     t3 = time.perf_counter()
     sec["fusion"] = t3 - t2
+    fused = fr.triangulated
+    if single_view:
+        sv_means, sv_ok = single_view_horizontal(torch.cat(uvs, dim=1), torch.cat(etas, dim=1), Ks, c2ws, means)
+        sv_ok &= dynamic & ~fr.triangulated
+        fr = FusionResult(torch.where(sv_ok[:, None], sv_means, fr.means), fr.cov, fr.triangulated | sv_ok, fr.q)
     inside, visible = _mask_counts(fr.means, instance_ids, groups, prev=False)
     valid = validate_counts(inside, visible, tolerance)
     follow = valid & fr.triangulated if untriangulated_follow else valid
@@ -143,5 +153,5 @@ def predict_motion(
     grown = cov + (q * q) * torch.eye(3, dtype=dt, device=means.device)
     P = torch.where(follow[:, None, None], fr.cov, grown)
     sec["validation"] = time.perf_counter() - t3
-    return MotionPrediction(means=out, cov=P, dynamic=dynamic, triangulated=tri.ok, fused=fr.triangulated,
-                            valid=valid, q=q, seconds=sec)
+    return MotionPrediction(means=out, cov=P, dynamic=dynamic, triangulated=tri.ok, fused=fused,
+                            valid=valid, q=q, seconds=sec, single_view=fr.triangulated & ~fused)

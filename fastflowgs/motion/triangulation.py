@@ -117,3 +117,36 @@ def triangulate(
         mean, cov, ok, n, s2 = weighted_dlt(origins, dirs, w * keep, min_views=min_views)
     mean = torch.where(ok[..., None], mean, prev_means.expand_as(mean))
     return Triangulation(means=mean, cov=cov, ok=ok, views=n, sigma2=s2)
+
+
+def single_view_horizontal(
+    uv: Tensor,  # [L, V, N, 2] displaced projected means at t (pixels of each view's camera at t)
+    eta: Tensor,  # [L, V, N] observation weights
+    Ks: Tensor,  # [V, 3, 3] intrinsics at t
+    c2ws: Tensor,  # [V, 4, 4] camera-to-world at t
+    prev_means: Tensor,  # [N, 3] positions at t-1
+    min_cos: float = 0.05,
+) -> tuple[Tensor, Tensor]:
+    """Where one view is all there is: the best-weighted observation's ray met with the horizontal plane through
+    the Gaussian's position at t-1 (world Z up, DESIGN.md §2) — a car moves along the ground between two frames.
+
+    The weighted DLT needs two views; on sparse rigs the car is often tracked in one. This is a departure from the
+    paper, used only for Gaussians no level triangulated (docs/fastflowgs.md). Rays within ``min_cos`` of
+    horizontal (grazing the plane) give nothing. -> (means [N, 3], ok [N])."""
+    L, V, N, _ = uv.shape
+    assert eta.shape == (L, V, N) and prev_means.shape == (N, 3), (eta.shape, prev_means.shape)
+    if L == 0 or V == 0 or N == 0:
+        return prev_means.clone(), torch.zeros(N, dtype=torch.bool, device=prev_means.device)
+    origins, d = pixel_rays(uv, Ks, c2ws)  # [V, 3], [L, V, N, 3]
+    flat = eta.permute(2, 0, 1).reshape(N, L * V)  # per Gaussian, its (level, view) observations
+    best = flat.argmax(-1)
+    has = flat.gather(1, best[:, None])[:, 0] > 0
+    lvl, view = best // V, best % V
+    n = torch.arange(N, device=uv.device)
+    ray = d[lvl, view, n]  # [N, 3]
+    o = origins[view]  # [N, 3]
+    ok = has & (ray[:, 2].abs() > min_cos)
+    s = (prev_means[:, 2] - o[:, 2]) / torch.where(ok, ray[:, 2], torch.ones_like(ray[:, 2]))
+    ok &= s > 0
+    hit = o + s[:, None] * ray
+    return torch.where(ok[:, None], hit, prev_means), ok

@@ -101,6 +101,15 @@ def rasterize_torch(
     )
     f_rows = feats.reshape(C * N, feats.shape[-1]).index_select(0, plan.row_gauss)
     feat, alpha, tk_i, tk_w = CompositeRows.apply(Q, f_rows, plan, top_k, max(N, 1))
+    return assemble_output(feat, alpha, C, H, W, Dc, backgrounds, render_depth, proj.means2d, proj.radii, tk_i,
+                           tk_w.detach(), top_k, "torch")
+
+
+def assemble_output(feat: Tensor, alpha: Tensor, C: int, H: int, W: int, Dc: int, backgrounds: Tensor | None,
+                    render_depth: bool, means2d: Tensor, radii: Tensor, tk_i: Tensor, tk_w: Tensor, top_k: int,
+                    backend: str) -> RenderOutput:
+    """RenderOutput from composited features ``[C*H*W, Dc (+1 depth)]`` and alpha ``[C*H*W]`` (both CPU backends):
+    background behind the colour, expected depth = sum(w z) / max(alpha, 1e-10)."""
     feat = feat.reshape(C, H, W, -1)
     alpha = alpha.reshape(C, H, W, 1)
     out_col = feat[..., :Dc]
@@ -111,9 +120,9 @@ def rasterize_torch(
         colors=out_col,
         alphas=alpha,
         depths=depths,
-        means2d=proj.means2d,
-        radii=proj.radii,
+        means2d=means2d,
+        radii=radii,
         topk_ids=tk_i.reshape(C, H, W, top_k),
-        topk_weights=tk_w.detach().reshape(C, H, W, top_k),
-        backend="torch",
+        topk_weights=tk_w.reshape(C, H, W, top_k),
+        backend=backend,
     )

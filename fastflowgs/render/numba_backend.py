@@ -29,14 +29,13 @@ from .api import RenderOutput
 from .constants import (
     ALPHA_MAX,
     ALPHA_MIN,
-    DEPTH_ALPHA_MIN,
     FOV_CLAMP,
     GAUSSIAN_EXTEND,
     GSPLAT_TILE,
     RADIUS_CLIP,
     T_STOP,
 )
-from .cpu import gaussian_colors
+from .cpu import assemble_output, gaussian_colors
 
 DEFAULT_TILE = 4  # divides gsplat's 16, so the binning stays exact (tiles.py); 4 was fastest (bench_render.py)
 CHUNK = 4  # tiles per scheduling chunk of the parallel loops
@@ -324,6 +323,38 @@ def _cov3d(quats, scales, n, out):  # pragma: no cover - compiled
     return qw, qx, qy, qz, qn
 
 
+@njit(cache=True, inline="always")
+def _ewa(R, Sig, mean, K, W, H, eps2d, near, far, S):  # pragma: no cover - compiled
+    """Camera-space centre, the EWA Jacobian at the clamped x/z, y/z, S = R Sigma R^T (into S) and the 2D
+    covariance of one (camera, Gaussian) — projection.py's maths, shared by the forward and backward kernels.
+    Outside [near, far] the depth used is 1 (the safe value culled Gaussians go through the maths with)."""
+    tx = R[0, 0] * mean[0] + R[0, 1] * mean[1] + R[0, 2] * mean[2] + R[0, 3]
+    ty = R[1, 0] * mean[0] + R[1, 1] * mean[1] + R[1, 2] * mean[2] + R[1, 3]
+    tz = R[2, 0] * mean[0] + R[2, 1] * mean[1] + R[2, 2] * mean[2] + R[2, 3]
+    z = tz if near <= tz <= far else 1.0
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    lxp = (W - cx) / fx + FOV_CLAMP * 0.5 * W / fx
+    lxn = cx / fx + FOV_CLAMP * 0.5 * W / fx
+    lyp = (H - cy) / fy + FOV_CLAMP * 0.5 * H / fy
+    lyn = cy / fy + FOV_CLAMP * 0.5 * H / fy
+    xr, yr = tx / z, ty / z
+    xz = max(min(xr, lxp), -lxn)
+    yz = max(min(yr, lyp), -lyn)
+    j00, j02, j11, j12 = fx / z, -fx * xz / z, fy / z, -fy * yz / z
+    for i in range(3):
+        for j in range(3):
+            acc = 0.0
+            for k in range(3):
+                for m in range(3):
+                    acc += R[i, k] * Sig[k, m] * R[j, m]
+            S[i, j] = acc
+    sxx = j00 * j00 * S[0, 0] + 2 * j00 * j02 * S[0, 2] + j02 * j02 * S[2, 2] + eps2d
+    syy = j11 * j11 * S[1, 1] + 2 * j11 * j12 * S[1, 2] + j12 * j12 * S[2, 2] + eps2d
+    sxy = j00 * j11 * S[0, 1] + j00 * j12 * S[0, 2] + j02 * j11 * S[1, 2] + j02 * j12 * S[2, 2]
+    x_free, y_free = -lxn < xr < lxp, -lyn < yr < lyp
+    return tx, ty, tz, z, xz, yz, j00, j02, j11, j12, sxx, sxy, syy, x_free, y_free
+
+
 @njit(parallel=True, cache=True)
 def _project_fwd(means, quats, scales, opac, use_opac, vm, Ks, W, H, eps2d, near, far,
                  m2d, con, cov2d, depth, radii, ok):  # pragma: no cover - compiled
@@ -332,36 +363,15 @@ def _project_fwd(means, quats, scales, opac, use_opac, vm, Ks, W, H, eps2d, near
     for n in prange(N):
         Sig = np.empty((3, 3))
         _cov3d(quats, scales, n, Sig)
+        S = np.empty((3, 3))
         for c in range(C):
             R = vm[c]
-            tx = R[0, 0] * means[n, 0] + R[0, 1] * means[n, 1] + R[0, 2] * means[n, 2] + R[0, 3]
-            ty = R[1, 0] * means[n, 0] + R[1, 1] * means[n, 1] + R[1, 2] * means[n, 2] + R[1, 3]
-            tz = R[2, 0] * means[n, 0] + R[2, 1] * means[n, 1] + R[2, 2] * means[n, 2] + R[2, 3]
+            tx, ty, tz, z, _, _, _, _, _, _, sxx, sxy, syy, _, _ = _ewa(
+                R, Sig, means[n], Ks[c], W, H, eps2d, near, far, S)
             depth[c, n] = tz
             in_depth = tz >= near and tz <= far
-            z = tz if in_depth else 1.0
-            fx, fy, cx, cy = Ks[c, 0, 0], Ks[c, 1, 1], Ks[c, 0, 2], Ks[c, 1, 2]
-            m2d[c, n, 0] = fx * tx / z + cx
-            m2d[c, n, 1] = fy * ty / z + cy
-            lxp = (W - cx) / fx + FOV_CLAMP * 0.5 * W / fx
-            lxn = cx / fx + FOV_CLAMP * 0.5 * W / fx
-            lyp = (H - cy) / fy + FOV_CLAMP * 0.5 * H / fy
-            lyn = cy / fy + FOV_CLAMP * 0.5 * H / fy
-            xz = max(min(tx / z, lxp), -lxn)
-            yz = max(min(ty / z, lyp), -lyn)
-            j00, j02, j11, j12 = fx / z, -fx * xz / z, fy / z, -fy * yz / z
-            # S = R Sigma R^T (rows of the camera rotation)
-            S = np.empty((3, 3))
-            for i in range(3):
-                for j in range(3):
-                    acc = 0.0
-                    for k in range(3):
-                        for m in range(3):
-                            acc += R[i, k] * Sig[k, m] * R[j, m]
-                    S[i, j] = acc
-            sxx = j00 * j00 * S[0, 0] + 2 * j00 * j02 * S[0, 2] + j02 * j02 * S[2, 2] + eps2d
-            syy = j11 * j11 * S[1, 1] + 2 * j11 * j12 * S[1, 2] + j12 * j12 * S[2, 2] + eps2d
-            sxy = j00 * j11 * S[0, 1] + j00 * j12 * S[0, 2] + j02 * j11 * S[1, 2] + j02 * j12 * S[2, 2]
+            m2d[c, n, 0] = Ks[c, 0, 0] * tx / z + Ks[c, 0, 2]
+            m2d[c, n, 1] = Ks[c, 1, 1] * ty / z + Ks[c, 1, 2]
             cov2d[c, n, 0], cov2d[c, n, 1], cov2d[c, n, 2] = sxx, sxy, syy
             det = sxx * syy - sxy * sxy
             dets = det if det > 0 else 1.0
@@ -397,28 +407,9 @@ def _project_bwd(means, quats, scales, vm, Ks, W, H, eps2d, ok, v_m2d, v_con, v_
             if not ok[c, n]:
                 continue
             R = vm[c]
-            tx = R[0, 0] * means[n, 0] + R[0, 1] * means[n, 1] + R[0, 2] * means[n, 2] + R[0, 3]
-            ty = R[1, 0] * means[n, 0] + R[1, 1] * means[n, 1] + R[1, 2] * means[n, 2] + R[1, 3]
-            z = R[2, 0] * means[n, 0] + R[2, 1] * means[n, 1] + R[2, 2] * means[n, 2] + R[2, 3]
-            fx, fy, cx, cy = Ks[c, 0, 0], Ks[c, 1, 1], Ks[c, 0, 2], Ks[c, 1, 2]
-            lxp = (W - cx) / fx + FOV_CLAMP * 0.5 * W / fx
-            lxn = cx / fx + FOV_CLAMP * 0.5 * W / fx
-            lyp = (H - cy) / fy + FOV_CLAMP * 0.5 * H / fy
-            lyn = cy / fy + FOV_CLAMP * 0.5 * H / fy
-            xr, yr = tx / z, ty / z
-            xz = max(min(xr, lxp), -lxn)
-            yz = max(min(yr, lyp), -lyn)
-            j00, j02, j11, j12 = fx / z, -fx * xz / z, fy / z, -fy * yz / z
-            for i in range(3):
-                for j in range(3):
-                    acc = 0.0
-                    for k in range(3):
-                        for m in range(3):
-                            acc += R[i, k] * Sig[k, m] * R[j, m]
-                    S[i, j] = acc
-            sxx = j00 * j00 * S[0, 0] + 2 * j00 * j02 * S[0, 2] + j02 * j02 * S[2, 2] + eps2d
-            syy = j11 * j11 * S[1, 1] + 2 * j11 * j12 * S[1, 2] + j12 * j12 * S[2, 2] + eps2d
-            sxy = j00 * j11 * S[0, 1] + j00 * j12 * S[0, 2] + j02 * j11 * S[1, 2] + j02 * j12 * S[2, 2]
+            tx, ty, _, z, xz, yz, j00, j02, j11, j12, sxx, sxy, syy, x_free, y_free = _ewa(
+                R, Sig, means[n], Ks[c], W, H, eps2d, -np.inf, np.inf, S)  # ok: in [near, far]
+            fx, fy = Ks[c, 0, 0], Ks[c, 1, 1]
             det = sxx * syy - sxy * sxy
             pa, pb, pc = syy / det, -sxy / det, sxx / det  # P = cov2d^-1
             ga, gb, gc = v_con[c, n, 0], 0.5 * v_con[c, n, 1], v_con[c, n, 2]
@@ -448,10 +439,10 @@ def _project_bwd(means, quats, scales, vm, Ks, W, H, eps2d, ok, v_m2d, v_con, v_
             v_z = v_depth[c, n] - vmx * fx * tx / (z * z) - vmy * fy * ty / (z * z)
             v_z += -v_j00 * fx / (z * z) + v_j02 * fx * xz / (z * z) - v_j11 * fy / (z * z) + v_j12 * fy * yz / (z * z)
             v_xz, v_yz = -v_j02 * fx / z, -v_j12 * fy / z
-            if -lxn < xr < lxp:
+            if x_free:
                 v_tx += v_xz / z
                 v_z -= v_xz * tx / (z * z)
-            if -lyn < yr < lyp:
+            if y_free:
                 v_ty += v_yz / z
                 v_z -= v_yz * ty / (z * z)
             for k in range(3):
@@ -607,19 +598,5 @@ def rasterize_numba(
         means2d.reshape(C * N, 2), conics.reshape(C * N, 3), opac_cn, feats.reshape(C * N, feats.shape[-1]),
         row_gauss, tile_start, (N, C, H, W, tile_size), int(top_k),
     )  # fmt: skip
-    feat = feat.reshape(C, H, W, -1)
-    alpha = alpha.reshape(C, H, W, 1)
-    out_col = feat[..., :Dc]
-    if backgrounds is not None:
-        out_col = out_col + (1.0 - alpha) * backgrounds[:, None, None, :]
-    depths = feat[..., Dc:] / alpha.clamp_min(DEPTH_ALPHA_MIN) if render_depth else None
-    return RenderOutput(
-        colors=out_col,
-        alphas=alpha,
-        depths=depths,
-        means2d=means2d,
-        radii=radii_xy.amax(-1),
-        topk_ids=tk_i.reshape(C, H, W, top_k),
-        topk_weights=tk_w.reshape(C, H, W, top_k),
-        backend="numba",
-    )
+    return assemble_output(feat, alpha, C, H, W, Dc, backgrounds, render_depth, means2d, radii_xy.amax(-1), tk_i,
+                           tk_w, top_k, "numba")

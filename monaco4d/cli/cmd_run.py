@@ -28,7 +28,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--keep-checkpoints", action="store_true", help="keep every frame's checkpoint, not only the latest")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     g = p.add_argument_group("FastFlowGS ablations (config keys levels, agreement, kalman, uncertainty_densify, "
-                             "tracker; docs/fastflowgs.md)")
+                             "single_view, tracker; docs/fastflowgs.md)")
     g.add_argument("--levels", metavar="L1,L2", help="correspondence levels, e.g. sparse,medium,dense[,raft]")
     g.add_argument("--no-agreement", dest="agreement", action="store_false", default=None,
                    help="no cross-level agreement (C_l = Voronoi confidence)")
@@ -36,6 +36,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="no Kalman fusion / temporal prior (mean of the levels)")
     g.add_argument("--no-uncertainty-densify", dest="uncertainty_densify", action="store_false", default=None,
                    help="no clone/split of high-uncertainty Gaussians before the finetune")
+    g.add_argument("--no-single-view", dest="single_view", action="store_false", default=None,
+                   help="no one-view fallback (Gaussians no level triangulated stay or follow their car)")
     g.add_argument("--tracker", metavar="NAME", help="'oracle': GT optical flow as the only level (flagged)")
 
 
@@ -67,7 +69,8 @@ def run(args: argparse.Namespace) -> int:
         sequence = ids[0]
     open_sequence(root, sequence)  # the cheap checks first: nothing is built for a run that cannot start
     check_destination(Path(args.out), args.resume)
-    ablation = {k: getattr(args, k) for k in ("levels", "agreement", "kalman", "uncertainty_densify", "tracker")
+    ablation = {k: getattr(args, k) for k in ("levels", "agreement", "kalman", "uncertainty_densify", "single_view",
+                                              "tracker")
                 if getattr(args, k) is not None}
     config.update(ablation)
     method = create_method(args.method, config, args.device)

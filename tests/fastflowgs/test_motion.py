@@ -350,3 +350,38 @@ def test_select_uncertain_picks_high_trace_and_splits_large_ones():
     assert set(split.tolist()) == {6, 4, 14} and set(clone.tolist()) == {5, 15}
     clone, split = select_uncertain(trace, scale, cand, ratio=2.0, max_fraction=0.15)
     assert sorted(clone.tolist() + split.tolist()) == [5, 6]  # capped at 2 -> the largest traces
+
+
+def test_single_view_horizontal_recovers_a_move_along_the_ground():
+    from fastflowgs.motion.triangulation import single_view_horizontal
+
+    Ks, w2cs = _rig(3, seed=4)
+    c2ws = torch.linalg.inv(w2cs)
+    rng = np.random.default_rng(2)
+    N = 20
+    prev = torch.tensor(rng.normal(0, 1.0, (N, 3)), dtype=T)
+    prev[:, 2] -= 4.0  # below the cameras (rays look down on the ground, not along it)
+    move = torch.tensor(rng.normal(0, 0.5, (N, 3)), dtype=T)
+    move[:, 2] = 0.0  # along the ground (world Z up)
+    new = prev + move
+    p_cam = torch.einsum("vij,nj->vni", w2cs[:, :3, :3], new) + w2cs[:, None, :3, 3]
+    uv = torch.einsum("vij,vnj->vni", Ks, p_cam)
+    uv = (uv[..., :2] / uv[..., 2:])[None].repeat(2, 1, 1, 1)  # [L=2, V, N, 2]
+    eta = torch.zeros(2, 3, N, dtype=T)
+    view = torch.tensor(rng.integers(0, 3, N))
+    eta[1, view, torch.arange(N)] = 1.0  # one observation per Gaussian, in a random view, at level 1
+    eta[0, (view + 1) % 3, torch.arange(N)] = 0.5  # a weaker one elsewhere, with a wrong position
+    uv[0] += 7.0
+    means, ok = single_view_horizontal(uv, eta, Ks, c2ws, prev)
+    assert bool(ok.all())
+    assert torch.allclose(means, new, atol=1e-9)  # the best-weighted view's ray met with z = z_{t-1}
+    eta[:, :, :5] = 0.0  # unobserved: nothing
+    means, ok = single_view_horizontal(uv, eta, Ks, c2ws, prev)
+    assert not bool(ok[:5].any()) and torch.equal(means[:5], prev[:5]) and bool(ok[5:].all())
+    # a ray (nearly) parallel to the ground plane gives nothing
+    flat_c2w = torch.eye(4, dtype=T)[None]
+    flat_c2w[0, :3, :3] = torch.tensor([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]], dtype=T)  # optical axis along +Y
+    K = torch.tensor([[[50.0, 0, 32], [0, 50, 24], [0, 0, 1]]], dtype=T)
+    m, ok = single_view_horizontal(torch.tensor([[[[32.0, 24.0]]]], dtype=T), torch.ones(1, 1, 1, dtype=T), K,
+                                   flat_c2w, torch.tensor([[0.0, 5.0, -1.0]], dtype=T))
+    assert not bool(ok[0])

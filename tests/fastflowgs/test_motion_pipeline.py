@@ -80,9 +80,9 @@ def test_oracle_prediction_lands_dynamic_gaussians_near_their_gt_positions(tiny_
     assert 0.5 * scale < pred.q < 2.0 * scale  # q_t: the median triangulated displacement
     stats = pred.stats(["oracle"])
     assert stats["triangulated"]["oracle"] == int(pred.fused.sum()) and stats["q_t"] == pred.q
-    # without the fallback, untriangulated Gaussians stay behind: their error is the full motion
+    # without the fallbacks (the paper's temporal term), untriangulated Gaussians stay behind
     stay = predict_motion(pts, torch.zeros(N, 3, 3, dtype=T), inst, [_group(seq, cams, pts, t0)], None,
-                          untriangulated_follow=False)  # fmt: skip
+                          untriangulated_follow=False, single_view=False)  # fmt: skip
     left = ~stay.fused & stay.valid
     if bool(left.any()):
         torch.testing.assert_close(stay.means[left], pts[left])
