@@ -1,18 +1,20 @@
-"""The compiled CPU backend: projection and SH in PyTorch (autograd), binning and per-pixel compositing in numba.
+"""The compiled CPU backend: EWA projection, binning and compositing in numba (backwards written out), SH in torch.
 
 Same rules and outputs as the pure-PyTorch backend (`cpu.py`, the reference every rule test runs on):
 the candidate pixel box of a Gaussian is gsplat's tile rectangle intersected with its opacity-aware
 ellipse box (`tiles.candidate_boxes`), rows are sorted by (camera, tile, depth, flat index), and each
-pixel walks its tile's list front to back exactly like gsplat's forward kernel: alpha = min(0.999,
+pixel sees its tile's list front to back exactly as in gsplat's forward kernel: alpha = min(0.999,
 o exp(-sigma)), skip alpha < 1/255 (and sigma < 0), stop before the first Gaussian whose next
-transmittance would be <= 1e-4. The backward walks the same list back to front from the last
+transmittance would be <= 1e-4 (the loop runs rows outer, the tile's pixels inner, so a row's Gaussian
+is read once per tile). The backward walks the same lists back to front from each pixel's last
 contributing row, recovering T by division as gsplat's backward kernel does, and writes one gradient
-row per (Gaussian, tile) pair, so tiles run in parallel without atomics; rows are summed per Gaussian
-with one `index_add_`.
+row per (Gaussian, tile) pair, so tiles run in parallel without atomics; `_reduce_rows` sums them per
+Gaussian.
 
 Why a second CPU backend: the vectorised backend evaluates every padded (row, pixel) pair of a bucket
-and builds a large autograd graph; a per-pixel loop stops at T_STOP and skips culled pairs, which is
-3-6x less time per optimisation step at the sizes the streaming methods use (benchmarks/bench_render.py).
+and builds an autograd graph of ~250 small ops per call; here a pixel stops at T_STOP and culled pairs
+cost a comparison. Measured: 1.4-3.2x faster on full frames (benchmarks/bench_render.py), 2.2x per
+3DGS-Base step on tiny (docs/renderer.md).
 """
 
 from __future__ import annotations
