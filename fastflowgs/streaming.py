@@ -160,6 +160,11 @@ class GaussianStreamingMethod:
         for key in ("iters", "static_init_iters", "dynamic_init_iters", "init_frame_iters", "static_sh_iters"):
             if not isinstance(cfg[key], int) or isinstance(cfg[key], bool) or cfg[key] < 0:
                 raise MethodConfigError(f"config {key!r} must be a non-negative integer, got {cfg[key]!r}")
+        vpi, ratio = cfg["views_per_iter"], cfg["bucket_ratio"]
+        if not isinstance(vpi, int) or isinstance(vpi, bool) or vpi < 0:
+            raise MethodConfigError(f"config 'views_per_iter' must be a non-negative integer, got {vpi!r}")
+        if not isinstance(ratio, int | float) or isinstance(ratio, bool) or not (ratio == 0 or ratio >= 1):
+            raise MethodConfigError(f"config 'bucket_ratio' must be 0 (one bucket) or >= 1, got {ratio!r}")
         if not isinstance(cfg["sh_degree"], int) or not 0 <= cfg["sh_degree"] <= 3:
             raise MethodConfigError(f"config 'sh_degree' must be 0..3, got {cfg['sh_degree']!r}")
         dev = torch.device(device)
@@ -650,11 +655,12 @@ class GaussianStreamingMethod:
             return None
         area = [(b[2] - b[0]) * (b[3] - b[1]) for b in boxes]
         order = sorted(range(len(cams)), key=lambda i: -area[i])
-        per_iter, ratio = max(self.config["views_per_iter"], 1), float(self.config["bucket_ratio"])
+        per_iter, ratio = self.config["views_per_iter"], float(self.config["bucket_ratio"])
         buckets: list[list[int]] = [[]]
         for i in order:
             b = buckets[-1]
-            if b and len(b) >= per_iter and ratio > 0 and area[i] * ratio < area[b[0]]:
+            # views_per_iter 0 means every view every iteration: one bucket, as does bucket_ratio 0
+            if b and per_iter and len(b) >= per_iter and ratio > 0 and area[i] * ratio < area[b[0]]:
                 buckets.append([])
             buckets[-1].append(i)
         margin = self.config["crop_margin"] if self.config["crop"] else 0

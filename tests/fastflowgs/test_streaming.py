@@ -183,6 +183,10 @@ def test_bad_config_is_one_clear_error():
         GaussianStreamingMethod({"iters": -1})
     with pytest.raises(MethodConfigError, match="sh_degree"):
         GaussianStreamingMethod({"sh_degree": 5})
+    with pytest.raises(MethodConfigError, match="bucket_ratio"):
+        GaussianStreamingMethod({"bucket_ratio": 0.5})
+    with pytest.raises(MethodConfigError, match="views_per_iter"):
+        GaussianStreamingMethod({"views_per_iter": -2})
     if not torch.cuda.is_available():
         with pytest.raises(MethodConfigError, match="CUDA"):
             GaussianStreamingMethod({}, device="cuda")
@@ -250,6 +254,8 @@ def test_crop_buckets_group_views_of_similar_box_area(seq, cache_dir):
         assert g["gt"].shape[1:3] == (g["h"], g["w"]) and g["vm"].shape[0] == len(g["cams"])
     assert [max(area[c.id] for c in g["cams"]) for g in groups] == sorted(
         (max(area[c.id] for c in g["cams"]) for g in groups), reverse=True)
-    one = GaussianStreamingMethod({**FAST, "init_cache": str(cache_dir), "bucket_ratio": 0})
-    one.initialize(DataGate(seq).view)
-    assert len(one._crop_batch(0)) == 1
+    for cfg in ({"bucket_ratio": 0}, {"views_per_iter": 0, "bucket_ratio": 2.0}):  # one bucket: every view
+        one, g1 = GaussianStreamingMethod({**FAST, "init_cache": str(cache_dir), **cfg}), DataGate(seq)
+        one.initialize(g1.view)
+        g1.set_frame(1)
+        assert len(one._crop_batch(1)) == 1
