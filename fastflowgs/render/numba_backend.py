@@ -146,22 +146,29 @@ def _forward(tile_start, row_gauss, m2d, con, op, lim, feats, N, C, H, W, ts,
     D = feats.shape[1]
     K = tk_i.shape[1]
     P = ts * ts
-    for tile in prange(C * TY * TX):
+    n_t = C * TY * TX
+    # per-tile scratch allocated once (an allocation per tile inside the parallel loop costs more than the tile)
+    pix_a = np.empty((n_t, P), np.int64)
+    cxp_a, cyp_a, T_a = np.empty((n_t, P)), np.empty((n_t, P)), np.empty((n_t, P))
+    last_a = np.empty((n_t, P), np.int64)
+    done_a = np.empty((n_t, P), np.bool_)
+    acc_a = np.empty((n_t, P, D))
+    fr_a = np.empty((n_t, D))
+    for tile in prange(n_t):
         s, e = tile_start[tile], tile_start[tile + 1]
         c = tile // (TX * TY)
         rem = tile - c * TX * TY
         ty = rem // TX
         tx = rem - ty * TX
-        pix = np.empty(P, np.int64)
-        cxp = np.empty(P)
-        cyp = np.empty(P)
-        T = np.ones(P)
-        lastr = np.full(P, s - 1, np.int64)
-        done = np.zeros(P, np.bool_)
-        acc = np.zeros((P, D))
-        fr = np.empty(D)
+        pix, cxp, cyp, T = pix_a[tile], cxp_a[tile], cyp_a[tile], T_a[tile]
+        lastr, done, acc, fr = last_a[tile], done_a[tile], acc_a[tile], fr_a[tile]
         n_done = 0
         for lane in range(P):
+            T[lane] = 1.0
+            lastr[lane] = s - 1
+            done[lane] = False
+            for d in range(D):
+                acc[lane, d] = 0.0
             px, py = tx * ts + lane % ts, ty * ts + lane // ts
             pix[lane] = (c * H + py) * W + px
             cxp[lane], cyp[lane] = px + 0.5, py + 0.5
@@ -226,24 +233,28 @@ def _backward(tile_start, row_gauss, m2d, con, op, lim, feats, C, H, W, ts,
     TY = (H + ts - 1) // ts
     D = feats.shape[1]
     P = ts * ts
-    for tile in prange(C * TY * TX):
+    n_t = C * TY * TX
+    cxp_a, cyp_a, T_a = np.empty((n_t, P)), np.empty((n_t, P)), np.empty((n_t, P))
+    Tf_a, ga_a = np.empty((n_t, P)), np.empty((n_t, P))
+    gf_a, buf_a = np.empty((n_t, P, D)), np.empty((n_t, P, D))
+    lst_a = np.empty((n_t, P), np.int64)
+    loc_a, fr_a = np.empty((n_t, 6 + D)), np.empty((n_t, D))
+    for tile in prange(n_t):
         s = tile_start[tile]
         c = tile // (TX * TY)
         rem = tile - c * TX * TY
         ty = rem // TX
         tx = rem - ty * TX
-        cxp = np.empty(P)
-        cyp = np.empty(P)
-        T = np.empty(P)
-        Tf = np.empty(P)
-        ga = np.empty(P)
-        gf = np.zeros((P, D))
-        buf = np.zeros((P, D))
-        lst = np.full(P, s - 1, np.int64)
+        cxp, cyp, T, Tf, ga = cxp_a[tile], cyp_a[tile], T_a[tile], Tf_a[tile], ga_a[tile]
+        gf, buf, lst, loc, fr = gf_a[tile], buf_a[tile], lst_a[tile], loc_a[tile], fr_a[tile]
         r_max = s - 1
         for lane in range(P):
             px, py = tx * ts + lane % ts, ty * ts + lane // ts
             cxp[lane], cyp[lane] = px + 0.5, py + 0.5
+            lst[lane] = s - 1
+            for d in range(D):
+                gf[lane, d] = 0.0
+                buf[lane, d] = 0.0
             if px >= W or py >= H:
                 continue
             p = (c * H + py) * W + px
@@ -253,8 +264,6 @@ def _backward(tile_start, row_gauss, m2d, con, op, lim, feats, C, H, W, ts,
                 gf[lane, d] = g_f[p, d]
             lst[lane] = last[p]
             r_max = max(r_max, last[p])
-        loc = np.empty(6 + D)
-        fr = np.empty(D)
         for r in range(r_max, s - 1, -1):
             g = row_gauss[r]
             mx, my = m2d[g, 0], m2d[g, 1]
@@ -362,10 +371,10 @@ def _project_fwd(means, quats, scales, opac, use_opac, vm, Ks, W, H, eps2d, near
                  m2d, con, cov2d, depth, radii, ok):  # pragma: no cover - compiled
     N = means.shape[0]
     C = vm.shape[0]
+    Sig_a, S_a = np.empty((N, 3, 3)), np.empty((N, 3, 3))  # scratch, allocated once
     for n in prange(N):
-        Sig = np.empty((3, 3))
+        Sig, S = Sig_a[n], S_a[n]
         _cov3d(quats, scales, n, Sig)
-        S = np.empty((3, 3))
         for c in range(C):
             R = vm[c]
             tx, ty, tz, z, _, _, _, _, _, _, sxx, sxy, syy, _, _ = _ewa(
@@ -399,12 +408,15 @@ def _project_bwd(means, quats, scales, vm, Ks, W, H, eps2d, ok, v_m2d, v_con, v_
                  v_means, v_quats, v_scales):  # pragma: no cover - compiled
     N = means.shape[0]
     C = vm.shape[0]
+    Sig_a, S_a = np.empty((N, 3, 3)), np.empty((N, 3, 3))  # scratch, allocated once
+    vS_a, vSig_a = np.empty((N, 3, 3)), np.empty((N, 3, 3))
+    vr_a = np.empty((N, 9))
     for n in prange(N):
-        Sig = np.empty((3, 3))
+        Sig, S, vS, vSig, vr = Sig_a[n], S_a[n], vS_a[n], vSig_a[n], vr_a[n]
         qw, qx, qy, qz, qn = _cov3d(quats, scales, n, Sig)
-        vSig = np.zeros((3, 3))
-        S = np.empty((3, 3))
-        vS = np.empty((3, 3))
+        for i in range(3):
+            for j in range(3):
+                vSig[i, j] = 0.0
         for c in range(C):
             if not ok[c, n]:
                 continue
@@ -459,7 +471,6 @@ def _project_bwd(means, quats, scales, vm, Ks, W, H, eps2d, ok, v_m2d, v_con, v_
                     vSig[i, j] += acc
         # Sigma = M M^T, M = Rq diag(s): v_M = 2 v_Sigma M; v_s_j = sum_i v_M_ij Rq_ij; v_Rq_ij = v_M_ij s_j
         r = _rotmat(qw, qx, qy, qz)
-        vr = np.empty(9)
         for i in range(3):
             for j in range(3):
                 vM = 0.0
