@@ -434,14 +434,12 @@ class GaussianStreamingMethod:
         base = default_cache_dir() if setting in (None, True) else Path(setting)
         return key, cache_path(base, self.data.id, key)
 
-    def _has_normals(self) -> bool:
-        """Whether the train views' normals at t = 0 can be read (the surfel initialisation uses them when so)."""
+    def _train_normals(self, cams: list) -> list[np.ndarray] | None:
+        """The train views' normals at t = 0, or None when any cannot be read (the surfels then fall back)."""
         try:
-            for cam in self.train_cameras(0):
-                self.data.normals(cam, 0)
+            return [np.asarray(self.data.normals(cam, 0)) for cam in cams]
         except (Monaco4DError, OSError):
-            return False
-        return True
+            return None
 
     def _init_cameras(self) -> list:
         return [c for c in self.data.cameras(split="init") if c.exists_at(0)]
@@ -452,13 +450,14 @@ class GaussianStreamingMethod:
         cams = self.train_cameras(0)
         if not cams:
             raise Monaco4DError(f"{self.data.id}: no train camera exists at frame 0")
-        surfels = cfg["static_surfels"] and self._has_normals()
+        normals = self._train_normals(cams) if cfg["static_surfels"] else None
+        surfels = normals is not None
         parts = []
-        for cam in cams:
+        for i, cam in enumerate(cams):
             m = self.mask(cam, 0)
             parts.append(backproject(cam, 0, self.data.rgb(cam, 0), np.asarray(self.data.depth(cam, 0)), m == 0,
                                      stride=cfg["static_stride"], max_depth=cfg["static_max_depth"],
-                                     normals=np.asarray(self.data.normals(cam, 0)) if surfels else None))
+                                     normals=normals[i] if surfels else None))
         p, c, f, *nr = (np.concatenate(x) for x in zip(*parts, strict=True))
         if cfg["static_finest"]:
             fine = finest_observations(p, f)
@@ -707,7 +706,7 @@ class GaussianStreamingMethod:
         lr0 = opt.lr("means")
         opt.schedules["means"] = exponential_lr(lr0, lr0 * self.config["means_lr_final"], max(iters - 1, 1))
         strategy = self._strategy(iters)
-        loss = torch.zeros(())
+        loss, comp, whole = torch.zeros(()), None, False
         thr = self.config.get("psnr_threshold")
         reached, reached_s, t_start = None, None, time.perf_counter()
         sizes = torch.tensor([len(g["cams"]) for g in groups], dtype=torch.float64)
@@ -716,7 +715,8 @@ class GaussianStreamingMethod:
             gi = 0 if len(groups) == 1 else int(torch.multinomial(sizes, 1, generator=self.gen))
             g = groups[gi]
             n = len(g["cams"])
-            rows = torch.randperm(n, generator=self.gen)[:per_iter] if per_iter and n > per_iter else slice(None)
+            whole = not (per_iter and n > per_iter) and len(groups) == 1  # this iteration renders every view
+            rows = slice(None) if not (per_iter and n > per_iter) else torch.randperm(n, generator=self.gen)[:per_iter]
             out, comp = self._render_group(opt.gs, g, rows)
             strategy.step_pre_backward(out)
             if thr is not None and reached is None and psnr(comp.detach().clamp(0, 1), g["gt"][rows]) >= thr:
@@ -732,8 +732,11 @@ class GaussianStreamingMethod:
             if pg["name"] == "means":
                 pg["lr"] = lr0
         self.dynamic = opt.gs
-        with torch.no_grad():
-            comps = [self._render_group(self.dynamic, g)[1] for g in groups]
+        if whole:  # the last iteration saw every view: its composite is the evaluation
+            comps = [comp]
+        else:
+            with torch.no_grad():
+                comps = [self._render_group(self.dynamic, g)[1] for g in groups]
         ev = {"loss": float(loss.detach()) if iters else float("nan"), "psnr_train": self._pooled_psnr(groups, comps),
               "mpsnr_train": self._pooled_psnr(groups, comps, mask=True)}
         if thr is not None:

@@ -26,10 +26,16 @@ def gaussian_window(size: int = SSIM_WINDOW, sigma: float = SSIM_SIGMA, dtype=to
     return (w / w.sum()).to(dtype=dtype, device=device)
 
 
+@functools.lru_cache(maxsize=16)
+def _taps(size: int, sigma: float, dtype: torch.dtype, device: torch.device) -> Tensor:
+    """:func:`gaussian_window`, cached: the blur runs ~10 times per optimisation step."""
+    return gaussian_window(size, sigma, dtype=dtype, device=device)
+
+
 @functools.lru_cache(maxsize=64)
 def _band(n: int, size: int, sigma: float, dtype: torch.dtype, device: torch.device) -> Tensor:
     """``[n, n]`` matrix B with (B v)_i = sum_j w_(j - i + size // 2) v_j: the 1-D Gaussian filter with zero padding."""
-    w = gaussian_window(size, sigma, dtype=dtype, device=device)
+    w = _taps(size, sigma, dtype, device)
     i = torch.arange(n, device=device)
     d = i[None, :] - i[:, None] + size // 2
     return torch.where((d >= 0) & (d < size), w[d.clamp(0, size - 1)], torch.zeros((), dtype=dtype, device=device))
@@ -46,13 +52,11 @@ def _blur(x: Tensor, size: int = SSIM_WINDOW, sigma: float = SSIM_SIGMA) -> Tens
     if w <= BAND_MAX:
         x = x @ _band(w, size, sigma, x.dtype, x.device).T
     else:
-        k = gaussian_window(size, sigma, dtype=x.dtype, device=x.device)
-        c = x.shape[1]
+        k, c = _taps(size, sigma, x.dtype, x.device), x.shape[1]
         x = F.conv2d(x, k.view(1, 1, 1, size).expand(c, 1, 1, size), padding=(0, size // 2), groups=c)
     if h <= BAND_MAX:
         return _band(h, size, sigma, x.dtype, x.device) @ x
-    k = gaussian_window(size, sigma, dtype=x.dtype, device=x.device)
-    c = x.shape[1]
+    k, c = _taps(size, sigma, x.dtype, x.device), x.shape[1]
     return F.conv2d(x, k.view(1, 1, size, 1).expand(c, 1, size, 1), padding=(size // 2, 0), groups=c)
 
 
