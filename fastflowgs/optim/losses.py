@@ -119,13 +119,25 @@ def masked_mean(x: Tensor, mask: Tensor | None) -> Tensor:
     return (x * m).sum() / m.sum().clamp_min(1.0)
 
 
-def photometric_loss(pred: Tensor, gt: Tensor, mask: Tensor | None = None, lambda_ssim: float = LAMBDA_SSIM) -> Tensor:
+def photometric_loss(pred: Tensor, gt: Tensor, mask: Tensor | None = None, lambda_ssim: float = LAMBDA_SSIM,
+                     fused: bool | None = None) -> Tensor:
     """L = (1 - lambda) L1 + lambda (1 - SSIM), both averaged over ``mask``.
 
-    pred, gt: [C, H, W, 3] in [0, 1]; mask: [C, H, W] bool/float or None (every pixel)."""
+    pred, gt: [C, H, W, 3] in [0, 1]; mask: [C, H, W] bool/float or None (every pixel). ``fused`` (default: on CPU)
+    computes the same value and gradient in one compiled pass (:mod:`fastflowgs.optim.loss_numba`)."""
     assert pred.shape == gt.shape and pred.ndim == 4, (pred.shape, gt.shape)
     if mask is not None:
         assert mask.shape == pred.shape[:3], (mask.shape, pred.shape)
+    if fused is None:
+        fused = pred.device.type == "cpu" and lambda_ssim != 0
+    if fused:
+        from .loss_numba import WINDOW, fused_photometric_loss
+
+        assert SSIM_WINDOW == WINDOW, "the fused loss unrolls an 11-tap window"
+
+        weight = torch.ones(pred.shape[:3], dtype=pred.dtype) if mask is None else mask
+        taps = _taps(SSIM_WINDOW, SSIM_SIGMA, torch.float64, torch.device("cpu")).numpy()
+        return fused_photometric_loss(pred, gt, weight, taps, SSIM_K1**2, SSIM_K2**2, lambda_ssim)
     l1 = masked_mean((pred - gt).abs().mean(dim=-1), mask)
     if lambda_ssim == 0:
         return l1

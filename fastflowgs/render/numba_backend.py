@@ -43,23 +43,16 @@ DEFAULT_TILE = 4  # divides gsplat's 16, so the binning stays exact (tiles.py); 
 CHUNK = 4  # tiles per scheduling chunk of the parallel loops
 
 
-@njit(cache=True)
-def _bin(m2d, cov2d, opac, radii, depth, N, W, H, ts):  # pragma: no cover - compiled
-    """Rows sorted by (camera, tile, depth, flat index): (row_gauss [M] flat c*N+n, tile_start [C*TY*TX + 1]).
-
-    The candidate box of a Gaussian is `tiles.candidate_boxes` (gsplat's 16-px tile rectangle of its per-axis
-    radii, intersected with its opacity-aware ellipse box), the same arithmetic in float64."""
-    CN = m2d.shape[0]
-    C = CN // N if N else 0
-    TX = (W + ts - 1) // ts
-    TY = (H + ts - 1) // ts
+@njit(parallel=True, cache=True)
+def _boxes(m2d, cov2d, opac, radii, W, H, ts, box, n_tiles):  # pragma: no cover - compiled
+    """Per flat Gaussian its candidate pixel box ``box [CN, 4]`` (u0, u1, v0, v1) and how many ts-tiles it touches
+    (``n_tiles [CN]``, 0: culled): `tiles.candidate_boxes` (gsplat's 16-px tile rectangle of its per-axis radii,
+    intersected with its opacity-aware ellipse box), the same arithmetic in float64."""
     G = GSPLAT_TILE
     tw, th = (W + G - 1) // G, (H + G - 1) // G
     big = float(max(W, H) + 2 * G)
-    box = np.empty((CN, 4), np.int64)
-    live = np.zeros(CN, np.bool_)
-    total = 0
-    for g in range(CN):
+    for g in prange(m2d.shape[0]):
+        n_tiles[g] = 0
         o = float(opac[g])
         q = 2.0 * math.log(max(o / ALPHA_MIN, 1e-30))
         rx, ry = radii[g, 0], radii[g, 1]
@@ -80,38 +73,59 @@ def _bin(m2d, cov2d, opac, radii, depth, N, W, H, ts):  # pragma: no cover - com
         if u1 < u0 or v1 < v0:
             continue
         box[g, 0], box[g, 1], box[g, 2], box[g, 3] = u0, u1, v0, v1
-        live[g] = True
-        total += (u1 // ts - u0 // ts + 1) * (v1 // ts - v0 // ts + 1)
-    order = np.argsort(depth, kind="mergesort")  # stable: equal depths keep index order, as gsplat's radix sort
+        n_tiles[g] = (u1 // ts - u0 // ts + 1) * (v1 // ts - v0 // ts + 1)
+
+
+@njit(cache=True)
+def _bin(m2d, cov2d, opac, radii, depth, N, W, H, ts):  # pragma: no cover - compiled
+    """Rows sorted by (camera, tile, depth, flat index): (row_gauss [M] flat c*N+n, tile_start [C*TY*TX + 1])."""
+    CN = m2d.shape[0]
+    C = CN // N if N else 0
+    TX = (W + ts - 1) // ts
+    TY = (H + ts - 1) // ts
+    box = np.empty((CN, 4), np.int64)
+    n_touch = np.empty(CN, np.int64)
+    _boxes(m2d, cov2d, opac, radii, W, H, ts, box, n_touch)
+    live = np.flatnonzero(n_touch)
+    total = n_touch.sum()
+    # stable: equal depths keep index order, as gsplat's radix sort (live is ascending)
+    order = live[np.argsort(depth[live], kind="mergesort")]
     rank = np.empty(CN, np.int64)
-    for i in range(CN):
+    for i in range(len(order)):
         rank[order[i]] = i
     # counting sort by tile, then each tile's short list by depth rank (parallel over tiles)
-    n_tiles = C * TY * TX
-    tile_start = np.zeros(n_tiles + 1, np.int64)
-    for g in range(CN):
-        if not live[g]:
-            continue
-        c = g // N
-        for ty in range(box[g, 2] // ts, box[g, 3] // ts + 1):
-            for tx in range(box[g, 0] // ts, box[g, 1] // ts + 1):
-                tile_start[(c * TY + ty) * TX + tx + 1] += 1
-    for t in range(n_tiles):
-        tile_start[t + 1] += tile_start[t]
-    fill = tile_start[:-1].copy()
+    n_t = C * TY * TX
+    tile_start = np.zeros(n_t + 1, np.int64)
     keys = np.empty(total, np.int64)
-    for g in range(CN):
-        if not live[g]:
-            continue
-        c = g // N
-        for ty in range(box[g, 2] // ts, box[g, 3] // ts + 1):
-            for tx in range(box[g, 0] // ts, box[g, 1] // ts + 1):
-                tile = (c * TY + ty) * TX + tx
-                keys[fill[tile]] = rank[g]
-                fill[tile] += 1
+    _count_fill(live, box, rank, N, C, TX, TY, ts, tile_start, keys)
     row_gauss = np.empty(total, np.int64)
     _sort_tiles(keys, tile_start, order, row_gauss)
     return row_gauss, tile_start
+
+
+@njit(parallel=True, cache=True)
+def _count_fill(live, box, rank, N, C, TX, TY, ts, tile_start, keys):  # pragma: no cover - compiled
+    """Counting sort of the (Gaussian, tile) pairs by tile, parallel over cameras (their tiles are disjoint):
+    tile_start [C*TY*TX + 1] becomes the row offsets, keys [M] the depth ranks in tile order (unsorted)."""
+    starts = np.searchsorted(live, np.arange(C + 1) * N)  # live is ascending: camera c's are live[starts[c]:...]
+    per = TY * TX
+    for c in prange(C):
+        for i in range(starts[c], starts[c + 1]):
+            g = live[i]
+            for ty in range(box[g, 2] // ts, box[g, 3] // ts + 1):
+                for tx in range(box[g, 0] // ts, box[g, 1] // ts + 1):
+                    tile_start[(c * TY + ty) * TX + tx + 1] += 1
+    for t in range(C * per):
+        tile_start[t + 1] += tile_start[t]
+    fill = tile_start[:-1].copy()
+    for c in prange(C):
+        for i in range(starts[c], starts[c + 1]):
+            g = live[i]
+            for ty in range(box[g, 2] // ts, box[g, 3] // ts + 1):
+                for tx in range(box[g, 0] // ts, box[g, 1] // ts + 1):
+                    tile = (c * TY + ty) * TX + tx
+                    keys[fill[tile]] = rank[g]
+                    fill[tile] += 1
 
 
 @njit(parallel=True, cache=True)

@@ -162,3 +162,44 @@ def test_ssim_map_backward_gradcheck(shape):
     b = torch.rand(shape, generator=g, dtype=torch.float64)
     w = torch.rand(shape[:3], generator=g, dtype=torch.float64)
     assert torch.autograd.gradcheck(lambda x: (ssim_map(x, b) * w).sum(), (a,), eps=1e-6, atol=1e-7, rtol=1e-5)
+
+
+@pytest.mark.parametrize("shape", [(2, 30, 41, 3), (1, 5, 3, 3), (3, 9, 140, 3)])
+@pytest.mark.parametrize("mask_kind", ["none", "bool", "float"])
+def test_fused_loss_equals_torch_path(shape, mask_kind):
+    """The compiled CPU loss (optim/loss_numba.py) gives the torch path's value and gradient."""
+    g = torch.Generator().manual_seed(11)
+    b = torch.rand(shape, generator=g, dtype=torch.float64)
+    a0 = (b + 0.2 * torch.randn(shape, generator=g, dtype=torch.float64)).clamp(0, 1)
+    mask = {"none": None, "bool": torch.rand(shape[:3], generator=g) > 0.4,
+            "float": torch.rand(shape[:3], generator=g, dtype=torch.float64)}[mask_kind]
+    for dtype, tol in ((torch.float64, 1e-12), (torch.float32, 2e-6)):
+        res = []
+        for fused in (False, True):
+            a = a0.to(dtype).detach().clone().requires_grad_(True)
+            loss = photometric_loss(a, b.to(dtype), mask, fused=fused)
+            loss.backward()
+            res.append((float(loss.detach()), a.grad))
+        (l_ref, g_ref), (l_got, g_got) = res
+        assert l_got == pytest.approx(l_ref, rel=tol, abs=tol)
+        assert float((g_got - g_ref).abs().max()) <= tol * max(float(g_ref.abs().max()), 1e-30)
+
+
+def test_fused_loss_gradcheck_and_skimage_value():
+    from skimage.metrics import structural_similarity
+
+    g = torch.Generator().manual_seed(12)
+    a = torch.rand((2, 8, 13, 3), generator=g, dtype=torch.float64, requires_grad=True)
+    b = torch.rand((2, 8, 13, 3), generator=g, dtype=torch.float64)
+    w = torch.rand((2, 8, 13), generator=g, dtype=torch.float64)
+    assert torch.autograd.gradcheck(lambda x: photometric_loss(x, b, w, fused=True), (a,), eps=1e-6, atol=1e-8)
+    # lambda 1 over the pixels a whole window covers: 1 - loss is scikit-image's SSIM
+    rng = np.random.default_rng(13)
+    x = rng.random((1, 40, 33, 3))
+    y = np.clip(x + rng.normal(0, 0.1, x.shape), 0, 1)
+    inner = torch.zeros((1, 40, 33), dtype=torch.bool)
+    inner[:, 5:-5, 5:-5] = True
+    got = 1 - float(photometric_loss(torch.tensor(x), torch.tensor(y), inner, lambda_ssim=1.0, fused=True))
+    want = structural_similarity(x[0], y[0], gaussian_weights=True, sigma=1.5, use_sample_covariance=False,
+                                 data_range=1.0, channel_axis=-1)
+    assert got == pytest.approx(want, abs=1e-9)
