@@ -19,7 +19,6 @@ import torch
 from numba import njit, prange
 from torch import Tensor
 
-
 WINDOW = 11  # the kernels unroll the SSIM window's 11 taps (losses falls back to torch for any other window)
 
 
