@@ -1,7 +1,7 @@
 """Reconstruction-core benchmark: t = 0 initialisation time, test-view PSNR at t = 0 beside the coverage
 ceiling, and per-frame step(t) time of 3DGS-Base, on a freshly generated synthetic sequence.
 
-    python benchmarks/bench_reconstruction.py [--preset tiny|demo] [--seed 901] [--frames 4] [--iters 100]
+    python benchmarks/bench_reconstruction.py [--preset tiny|demo] [--seed 901] [--frames 5] [--iters 100]
                                        [--threads N] [--json out.json]
 
 Coverage: the share of test-view pixels at t = 0 onto which at least one train pixel forward-splats with
@@ -99,7 +99,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--preset", default="tiny", choices=["tiny", "demo"])
     ap.add_argument("--seed", type=int, default=901)
-    ap.add_argument("--frames", type=int, default=4, help="frames to step through (t = 1 .. frames-1)")
+    ap.add_argument("--frames", type=int, default=5,
+                    help="frames to step through (t = 1 .. frames-1; the default 5 includes one static SH update, "
+                         "at t = 4, as one frame in static_sh_every = 4 does in a whole run)")
     ap.add_argument("--iters", type=int, default=100)
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     ap.add_argument("--json", type=Path, default=None)

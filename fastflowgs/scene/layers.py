@@ -87,13 +87,22 @@ def layer_depth(out: RenderOutput, min_alpha: float = 1e-3) -> Tensor:
 
 
 def composite_layers(dyn_color: Tensor, dyn_alpha: Tensor, dyn_depth: Tensor, st_color: Tensor, st_alpha: Tensor,
-                     st_depth: Tensor, sky: Tensor) -> Tensor:
+                     st_depth: Tensor, sky: Tensor, fused: bool | None = None) -> Tensor:
     """Merge two Gaussian layers and the sky per pixel, nearer Gaussian layer in front.
 
     colours [C, H, W, 3] (premultiplied, no background), alphas and depths [C, H, W, 1] (+inf where empty),
-    sky [C, H, W, 3] -> [C, H, W, 3]."""
+    sky [C, H, W, 3] -> [C, H, W, 3]. ``fused`` (default: on CPU) runs the same formula compiled
+    (:mod:`fastflowgs.scene.composite_numba`)."""
     assert dyn_color.shape == st_color.shape == sky.shape, (dyn_color.shape, st_color.shape, sky.shape)
     front = dyn_depth.detach() <= st_depth.detach()  # [C, H, W, 1]
+    if fused is None:
+        fused = dyn_color.device.type == "cpu"
+    if fused:
+        from .composite_numba import CompositeCPU
+
+        shape1 = dyn_color.shape[:-1] + (1,)
+        assert dyn_alpha.shape == st_alpha.shape == front.shape == shape1, (dyn_alpha.shape, st_alpha.shape, shape1)
+        return CompositeCPU.apply(dyn_color, dyn_alpha, front, st_color, st_alpha, sky)
     behind_static = st_color + (1 - st_alpha) * sky
     behind_dyn = dyn_color + (1 - dyn_alpha) * sky
     dyn_first = dyn_color + (1 - dyn_alpha) * behind_static

@@ -131,3 +131,22 @@ def test_common_windows_contain_their_boxes():
             fits = win.w >= b[2] - b[0] and win.h >= b[3] - b[1]
             if fits:
                 assert win.x0 <= b[0] and b[2] <= win.x0 + win.w and win.y0 <= b[1] and b[3] <= win.y0 + win.h
+
+
+def test_fused_composite_equals_torch_path():
+    """The compiled CPU merge (scene/composite_numba.py): the torch formula's output and every input gradient."""
+    g = torch.Generator().manual_seed(21)
+    shapes = (3, 1, 1, 3, 1, 1, 3)  # dyn colour, alpha, depth, static colour, alpha, depth, sky
+    ins = [torch.rand((2, 7, 9, k), generator=g, dtype=torch.float64) for k in shapes]
+    ins[2][0, :3] = float("inf")  # empty dynamic pixels: static in front
+    ins[5][1, 4:] = float("inf")
+    up = torch.rand((2, 7, 9, 3), generator=g, dtype=torch.float64)
+    res = []
+    for fused in (False, True):
+        x = [t.clone().requires_grad_(k not in (2, 5)) for k, t in enumerate(ins)]
+        out = composite_layers(*x, fused=fused)
+        out.backward(up)
+        res.append([out.detach()] + [x[k].grad for k in (0, 1, 3, 4, 6)])
+    for want, got in zip(*res, strict=True):
+        assert torch.allclose(got, want, rtol=1e-12, atol=1e-14)
+    assert bool((res[1][1] != 0).any())  # the dynamic colour gradient is not trivially zero
