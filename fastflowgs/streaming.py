@@ -68,20 +68,21 @@ DEFAULT_CONFIG: dict = {
     "seed": 0,
     "sh_degree": 1,
     # static layer (t = 0)
-    "static_stride": 2,  # back-project every n-th train pixel
+    "static_stride": 2,  # back-project every n-th pixel
     # 80k beat 25k / 40k by 0.3 / 0.05 dB of test-view PSNR at t = 0 (tiny seeds 907, 5150, 311, with init views)
     "static_max_points": 80_000,
     "static_max_depth": 1500.0,  # m; farther surfaces are left to the skybox
     "static_init_iters": 150,
     "static_batch": 2,  # views per static iteration (the t = 0 fit and the SH-only updates)
-    "static_opacity": 0.6,
     # back-project the init (hemisphere) views' static pixels too: +0.5 dB of test-view PSNR at t = 0 on tiny
+    # (seeds 907, 5150, 311; +0.7 dB on 4242, 777, which the choice did not see)
     "static_from_init": True,
     "static_finest": True,  # drop points seen >= 2x finer by another view (scene.init.finest_observations)
-    "static_surfels": True,  # flat Gaussians oriented by the train views' normals (False: isotropic, kNN-clipped)
-    # initial scale: this x the back-projected pixel footprint x stride (0.45 beat 0.6 by 0.15-0.35 dB of test-view
-    # PSNR at t = 0 on tiny seeds 907, 5150, 311)
-    "static_scale": 0.45,
+    "static_surfels": True,  # flat Gaussians oriented by the views' normals (False: isotropic, kNN-clipped)
+    # initial opacity and scale (this x the back-projected pixel footprint x stride): fainter, wider surfels blend
+    # where the views disagree; 0.3 / 0.6 beat 0.6 / 0.45 by 0.23 dB on seeds 907, 5150, 311 and 0.20 dB on 4242, 777
+    "static_opacity": 0.3,
+    "static_scale": 0.6,
     "static_lr_scale": 0.1,  # means lr = 1.6e-4 * static_lr_scale (m): depth-initialised points barely move
     # dynamic layer (t = 0)
     "dynamic_stride": 1,
