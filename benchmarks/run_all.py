@@ -28,6 +28,7 @@ QUICK_ARGS: dict[str, list[str]] = {
     "bench_download": ["--mb", "16", "--workers", "1", "2", "--repeat", "1"],
     "bench_eval": ["--preset", "tiny", "--repeat", "1"],
     "bench_fastflowgs": ["--frames", "3", "--iters", "5", "--variants", "base,full"],
+    "bench_losses": ["--reps", "5"],
     "bench_leaderboard": ["--seconds", "2", "--concurrency", "10", "--teams", "10"],
     "bench_methods": ["--repeat", "1"],
     "bench_motion": ["--gaussians", "5000", "--repeat", "1"],
