@@ -1,8 +1,8 @@
 """t = 0 initialisation helpers: coloured points from depth, and the on-disk cache of the t = 0 state.
 
-Static points come from the *train* views' depth at t = 0 (pixels whose mask is static, 0): the
-benchmark gives train-view depth, used here as a range sensor (documented in docs/methods.md).
-Dynamic points come from the ``init`` (hemisphere) cameras' depth at t = 0, pixels of each instance.
+Static points come from the *train* and ``init`` (hemisphere) views' depth at t = 0 (pixels whose mask is
+static, 0): the benchmark gives their depth, used here as a range sensor (documented in docs/methods.md).
+Dynamic points come from the ``init`` cameras' depth at t = 0, pixels of each instance.
 
 The cache key is a SHA-256 over the init config, the cameras the init reads (intrinsics and poses at
 t = 0) and the decoded content of every rgb / depth / mask image it reads, so two methods (base3dgs,
