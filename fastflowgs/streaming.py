@@ -73,7 +73,9 @@ DEFAULT_CONFIG: dict = {
     "static_max_points": 80_000,
     "static_max_depth": 1500.0,  # m; farther surfaces are left to the skybox
     "static_init_iters": 150,
-    "static_batch": 2,  # views per static iteration (the t = 0 fit and the SH-only updates)
+    # views per static iteration (the t = 0 fit and the SH-only updates); 4 beat 2 by 0.10 dB (seeds 907, 5150, 311)
+    # and 0.14 dB (4242, 777) of test-view PSNR at t = 0; 300 iterations of 4 views overfit (-0.2 dB)
+    "static_batch": 4,
     # back-project the init (hemisphere) views' static pixels too: +0.5 dB of test-view PSNR at t = 0 on tiny
     # (seeds 907, 5150, 311; +0.7 dB on 4242, 777, which the choice did not see)
     "static_from_init": True,
