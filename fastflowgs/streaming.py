@@ -73,7 +73,7 @@ DEFAULT_CONFIG: dict = {
     "static_max_points": 80_000,
     "static_max_depth": 1500.0,  # m; farther surfaces are left to the skybox
     "static_init_iters": 150,
-    # views per static iteration (the t = 0 fit and the SH-only updates); 4 beat 2 by 0.10 dB (seeds 907, 5150, 311)
+    # views per iteration of the static fit at t = 0; 4 beat 2 by 0.10 dB (seeds 907, 5150, 311)
     # and 0.14 dB (4242, 777) of test-view PSNR at t = 0; 300 iterations of 4 views overfit (-0.2 dB)
     "static_batch": 4,
     # back-project the init (hemisphere) views' static pixels too: +0.5 dB of test-view PSNR at t = 0 on tiny
@@ -104,6 +104,7 @@ DEFAULT_CONFIG: dict = {
     "means_lr_final": 0.1,  # per-frame means lr decays to this fraction over the frame's iterations
     "static_sh_every": 4,  # frames between static SH-only updates (0 = never)
     "static_sh_iters": 5,
+    "static_sh_batch": 2,  # full train views per SH-only step (4 made demo's update frame 5.0 -> 8.5 s)
     "psnr_threshold": None,  # dB: log the finetune iterations / seconds until the train-view PSNR first reaches it
     "crop_margin": 6,  # px around the dynamic layer's screen box
     "views_per_iter": 4,  # train views rendered per finetune iteration (random subset when more; 0 = all)
@@ -167,6 +168,9 @@ class GaussianStreamingMethod:
         for key in ("iters", "static_init_iters", "dynamic_init_iters", "init_frame_iters", "static_sh_iters"):
             if not isinstance(cfg[key], int) or isinstance(cfg[key], bool) or cfg[key] < 0:
                 raise MethodConfigError(f"config {key!r} must be a non-negative integer, got {cfg[key]!r}")
+        for key in ("static_batch", "static_sh_batch"):
+            if not isinstance(cfg[key], int) or isinstance(cfg[key], bool) or cfg[key] < 1:
+                raise MethodConfigError(f"config {key!r} must be a positive integer, got {cfg[key]!r}")
         vpi, ratio = cfg["views_per_iter"], cfg["bucket_ratio"]
         if not isinstance(vpi, int) or isinstance(vpi, bool) or vpi < 0:
             raise MethodConfigError(f"config 'views_per_iter' must be a non-negative integer, got {vpi!r}")
@@ -495,7 +499,7 @@ class GaussianStreamingMethod:
         sky_opt = torch.optim.Adam([self.sky.logits.requires_grad_(True)], lr=cfg["sky_lr"])
         groups = self._size_groups(cams)
         for it in range(iters):
-            loss = self._static_loss(self._static_views(groups, it), 0)
+            loss = self._static_loss(self._static_views(groups, it, cfg["static_batch"]), 0)
             opt.zero_grad()
             sky_opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -752,10 +756,10 @@ class GaussianStreamingMethod:
 
     def _update_static_sh(self, t: int, iters: int) -> None:
         """SH-only update of the static layer (and the skybox texture) on the full train views at t: ``iters`` steps on
-        ``static_batch`` random views each, as the t = 0 fit (all views every step cost 10 s per update on demo)."""
+        ``static_sh_batch`` random views each (all views every step cost 10 s per update on demo)."""
         groups = self._size_groups(self.train_cameras(t))
         for it in range(iters):
-            views = self._static_views(groups, it)
+            views = self._static_views(groups, it, self.config["static_sh_batch"])
             loss = self._static_loss(views, t)
             self.static_opt.zero_grad()
             self.sky_opt.zero_grad(set_to_none=True)
@@ -765,10 +769,10 @@ class GaussianStreamingMethod:
         self.static = self.static_opt.gs
         self._static_cache.clear()
 
-    def _static_views(self, groups: list[list], it: int) -> list:
-        """Iteration ``it`` of a static fit: up to ``static_batch`` random views of one size group (groups in turn)."""
+    def _static_views(self, groups: list[list], it: int, batch: int) -> list:
+        """Iteration ``it`` of a static fit: up to ``batch`` random views of one size group (groups in turn)."""
         group = groups[it % len(groups)]
-        pick = torch.randperm(len(group), generator=self.gen)[: self.config["static_batch"]].tolist()
+        pick = torch.randperm(len(group), generator=self.gen)[:batch].tolist()
         return [group[i] for i in pick]
 
     def _static_view(self, cam, t: int) -> dict[str, Tensor]:

@@ -187,6 +187,9 @@ def test_bad_config_is_one_clear_error():
         GaussianStreamingMethod({"bucket_ratio": 0.5})
     with pytest.raises(MethodConfigError, match="views_per_iter"):
         GaussianStreamingMethod({"views_per_iter": -2})
+    for key, bad in (("static_batch", 0), ("static_sh_batch", 1.5)):
+        with pytest.raises(MethodConfigError, match=key):
+            GaussianStreamingMethod({key: bad})
     if not torch.cuda.is_available():
         with pytest.raises(MethodConfigError, match="CUDA"):
             GaussianStreamingMethod({}, device="cuda")
