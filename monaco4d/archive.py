@@ -433,6 +433,8 @@ def _extract_zip(archive: Path, w: _Writer) -> None:
             name = info.orig_filename
             if "\x00" in name:
                 raise w.fail(name, "NUL byte in member name")
+            if not info.filename:  # zipfile's is_dir() would raise IndexError on it
+                raise w.fail(None, "member with an empty name")
             if info.flag_bits & 0x1:
                 raise w.fail(name, "encrypted entry not allowed")
             mode = (info.external_attr >> 16) & 0xFFFF

@@ -333,6 +333,9 @@ def extract_submission(archive: Path, sub_id: str, settings: Settings, display_n
         reason = "disk full" if err.errno == errno.ENOSPC else "storage error"
         raise UploadError(503, f"the server cannot store uploads right now ({reason}); nothing was counted, "
                                "please retry later") from None
+    except BaseException:  # an unexpected failure (a bug) still leaves nothing extracted behind
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
     root = staging
     if not (staging / "submission.json").exists():
         entries = list(staging.iterdir())

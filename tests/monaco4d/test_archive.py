@@ -247,6 +247,7 @@ ZIP_CASES = {
     "chardev": ([(_zinfo("dev", stat.S_IFCHR | 0o644), b"")], "device file"),
     "fifo": ([(_zinfo("pipe", stat.S_IFIFO | 0o644), b"")], "FIFO"),
     "duplicate": ([("a.txt", b"1"), ("a.txt", b"2")], "duplicate"),
+    "empty name": ([("ok.txt", b"ok"), (zipfile.ZipInfo(""), b"x")], "empty name"),  # found by test_upload_properties
 }
 
 
