@@ -13,11 +13,12 @@ gradient. In torch the same loss is ~60 image-sized ops and their autograd graph
 
 from __future__ import annotations
 
-import numba
 import numpy as np
 import torch
 from numba import njit, prange
 from torch import Tensor
+
+from fastflowgs.render.numba_backend import match_torch_threads
 
 WINDOW = 11  # the kernels unroll the SSIM window's 11 taps (losses falls back to torch for any other window)
 
@@ -117,7 +118,7 @@ class _FusedLoss(torch.autograd.Function):
         n = max(float(wt.sum(dtype=np.float64)), 1.0)
         grad = np.empty_like(x)
         sums = np.zeros((3 * B, 2))
-        numba.set_num_threads(max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)))
+        match_torch_threads()
         _fused(x, y, wt, taps.astype(x.dtype), c1, c2, lam, 1.0 / (3.0 * n), grad, sums)
         ctx.grad = torch.from_numpy(grad.reshape(B, 3, H, W)).permute(0, 2, 3, 1)
         l1, ss = sums.sum(0) / (3.0 * n)

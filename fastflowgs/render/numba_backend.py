@@ -43,6 +43,11 @@ DEFAULT_TILE = 4  # divides gsplat's 16, so the binning stays exact (tiles.py); 
 CHUNK = 4  # tiles per scheduling chunk of the parallel loops
 
 
+def match_torch_threads(threads: int | None = None) -> None:
+    """Run numba's parallel loops on ``threads`` workers (default torch's intra-op count), within numba's pool."""
+    numba.set_num_threads(max(1, min(threads or torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)))
+
+
 @njit(parallel=True, cache=True)
 def _boxes(m2d, cov2d, opac, radii, W, H, ts, box, n_tiles):  # pragma: no cover - compiled
     """Per flat Gaussian its candidate pixel box ``box [CN, 4]`` (u0, u1, v0, v1) and how many ts-tiles it touches
@@ -609,7 +614,7 @@ def rasterize_numba(
         raise ValueError("backend='numba' gives no gradient to viewmats / Ks; use backend='torch' for camera gradients")
     if 16 % tile_size:
         raise ValueError(f"tile_size must divide 16, got {tile_size}")
-    numba.set_num_threads(max(1, min(threads or torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)))
+    match_torch_threads(threads)
     C, N = viewmats.shape[0], means.shape[0]
     H, W = height, width
     means2d, conics, depths_cn, covars2d, radii_xy = _Project.apply(

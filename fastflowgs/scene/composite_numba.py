@@ -12,6 +12,8 @@ import torch
 from numba import njit, prange
 from torch import Tensor
 
+from fastflowgs.render.numba_backend import match_torch_threads
+
 
 @njit(parallel=True, cache=True)
 def _forward(dc, da, front, sc, sa, sky, out):  # pragma: no cover - compiled
@@ -61,6 +63,7 @@ class CompositeCPU(torch.autograd.Function):
         arrs = (_flat(dc, 3), _flat(da.to(dt), 1), _flat(front, 1), _flat(sc.to(dt), 3), _flat(sa.to(dt), 1),
                 _flat(sky.to(dt), 3))
         out = np.empty_like(arrs[0])
+        match_torch_threads()
         _forward(*arrs, out)
         ctx.arrs, ctx.shapes = arrs, (dc.shape, da.shape, sc.shape, sa.shape, sky.shape)
         ctx.dtypes = (dt, da.dtype, sc.dtype, sa.dtype, sky.dtype)
