@@ -10,7 +10,9 @@ view's sky pixels counted as covered (the issue's ~60-70 % counts them: the skyb
 views' sky); and the stricter share where the splatted point is the surface the test view sees (depth within
 5 % of the test view's GT depth). PSNR is also reported over the strictly covered pixels, beside a reference
 measured in the same run: the PSNR there of the train pixels themselves, forward-splatted with GT depth
-(z-buffered, nearest point wins) — what exact geometry with one train view's colours gives. Reference for
+(z-buffered, nearest point wins) — what exact geometry with one train view's colours gives; and over the pixels
+whose surface some train / init view sees at a finer footprint than the test view, beside that finest view's
+pixels sampled bilinearly there (image-based rendering with GT geometry, ``finest_view``). Reference for
 the step time: the same finetune iterations with the dynamic layer rendered over the full train views instead
 of the crop windows (``crop=False``), on the same model and frame in the same run, best of two each.
 """
@@ -89,6 +91,45 @@ def forward_splat(seq, t: int = 0) -> dict[str, np.ndarray]:
     return out
 
 
+def finest_view(seq, t: int = 0) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Per test camera at t: (ratio [H, W], colour [H, W, 3] in [0, 1]). ``ratio`` is the footprint of the finest
+    train / init view that sees the test pixel's surface (GT depth; the view's own depth within 5 % at the reprojected
+    pixel, static mask there) over the test pixel's footprint, +inf where no view sees it (and on sky); ``colour`` is
+    that view's image sampled bilinearly there — image-based rendering from the single finest view, a reference for
+    what the observations hold where they are finer than the test view."""
+    from scipy.ndimage import map_coordinates
+
+    views = [c for s in ("train", "init") for c in seq.cameras(split=s) if c.exists_at(t)]
+    out = {}
+    for cam in seq.cameras(split="test"):
+        if not cam.exists_at(t):
+            continue
+        dep = seq.depth(cam, t)
+        v, u = np.nonzero(np.isfinite(dep))
+        pts = cam.unproject(np.stack([u + 0.5, v + 0.5], -1), dep[v, u], t)
+        best, col = np.full(len(pts), np.inf), np.zeros((len(pts), 3))
+        for c in views:
+            uv, z = c.project(pts, t)
+            cu, cv = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
+            inside = (z > 0) & (cu >= 0) & (cv >= 0) & (cu < c.width) & (cv < c.height)
+            seen = np.zeros(len(pts), bool)
+            d = seq.depth(c, t)
+            seen[inside] = (np.abs(d[cv[inside], cu[inside]] - z[inside]) < 0.05 * z[inside]) & (
+                seq.mask(c, t)[cv[inside], cu[inside]] == 0)
+            f = z / c.K(t)[0, 0]
+            better = seen & (f < best)
+            rgb = seq.rgb(c, t).astype(np.float64) / 255.0
+            col[better] = np.stack([map_coordinates(rgb[..., k], [uv[better, 1] - 0.5, uv[better, 0] - 0.5], order=1,
+                                                    mode="nearest") for k in range(3)], -1)
+            best[better] = f[better]
+        ratio = np.full(dep.shape, np.inf)
+        ratio[v, u] = best / (dep[v, u] / cam.K(t)[0, 0])
+        img = np.zeros(dep.shape + (3,))
+        img[v, u] = col
+        out[cam.id] = (ratio, img)
+    return out
+
+
 def _psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray | None = None) -> float:
     err = ((a.astype(np.float64) - b.astype(np.float64)) / 255.0) ** 2
     mse = err.mean() if mask is None else err[mask].mean()
@@ -125,7 +166,9 @@ def main(argv: list[str] | None = None) -> int:
         cov = coverage_masks(seq, 0, tol=0.05)
         land = coverage_masks(seq, 0)
         splat = forward_splat(seq, 0)
+        finest = finest_view(seq, 0)
         psnrs, psnr_cov, covs, lands, lands_sky, ref_cov = [], [], [], [], [], []
+        fine_share, fine_ours, fine_ibr = [], [], []
         for cam in seq.cameras(split="test"):
             if cam.exists_at(0):
                 img, gt = method.render(cam, 0), seq.rgb(cam, 0)
@@ -135,6 +178,11 @@ def main(argv: list[str] | None = None) -> int:
                 covs.append(float(cov[cam.id].mean()))
                 lands.append(float(land[cam.id].mean()))
                 lands_sky.append(float((land[cam.id] | ~np.isfinite(seq.depth(cam, 0))).mean()))
+                ratio, ibr = finest[cam.id]
+                fine = ratio < 1  # some view sees the surface finer than this test view
+                fine_share.append(float(fine.mean()))
+                fine_ours.append(_psnr(img, gt, fine))
+                fine_ibr.append(_psnr(ibr * 255, gt, fine))
         steps, per_iter = [], []
         last = {}
         for t in range(1, min(args.frames, seq.num_frames)):
@@ -162,6 +210,9 @@ def main(argv: list[str] | None = None) -> int:
         "coverage_t0": round(statistics.mean(lands), 3), "coverage_with_sky_t0": round(statistics.mean(lands_sky), 3),
         "coverage_same_surface_t0": round(statistics.mean(covs), 3),
         "forward_splat_psnr_covered_t0": round(statistics.mean(ref_cov), 2),
+        "seen_finer_t0": round(statistics.mean(fine_share), 3),
+        "test_psnr_seen_finer_t0": round(statistics.mean(fine_ours), 2),
+        "finest_view_psnr_seen_finer_t0": round(statistics.mean(fine_ibr), 2),
         "step_s_mean": round(statistics.mean(steps), 3) if steps else None,
         "finetune_ms_per_iter": round(statistics.mean(per_iter), 1) if per_iter else None,
         "finetune_ms_per_iter_crop": round(min(crop_ms[1:] or crop_ms), 1),
@@ -172,7 +223,9 @@ def main(argv: list[str] | None = None) -> int:
           f"(coverage {100 * res['coverage_with_sky_t0']:.1f} % with sky, {100 * res['coverage_t0']:.1f} % without; "
           f"same-surface coverage {100 * res['coverage_same_surface_t0']:.1f} %, PSNR there "
           f"{res['test_psnr_covered_t0']} dB vs {res['forward_splat_psnr_covered_t0']} dB for the train pixels "
-          f"forward-splatted with GT depth); "
+          f"forward-splatted with GT depth; {100 * res['seen_finer_t0']:.1f} % seen finer by a train / init view, PSNR "
+          f"there {res['test_psnr_seen_finer_t0']} dB vs {res['finest_view_psnr_seen_finer_t0']} dB for that view's "
+          f"pixels, bilinear); "
           f"step({args.iters} it) {res['step_s_mean']} s/frame = {res['finetune_ms_per_iter']} ms/it "
           f"(same frame, 10 iterations: crop windows {res['finetune_ms_per_iter_crop']} ms/it vs full views "
           f"{res['finetune_ms_per_iter_full']} ms/it, "

@@ -38,6 +38,7 @@ from .constants import (
     T_STOP,
 )
 from .cpu import assemble_output, gaussian_colors
+from .projection import camera_centers
 
 DEFAULT_TILE = 4  # divides gsplat's 16, so the binning stays exact (tiles.py); 4 was fastest (bench_render.py)
 CHUNK = 4  # tiles per scheduling chunk of the parallel loops
@@ -354,15 +355,15 @@ def _cov3d(quats, scales, n, out):  # pragma: no cover - compiled
 
 
 @njit(cache=True, inline="always")
-def _ewa(R, Sig, mean, K, W, H, eps2d, near, far, S):  # pragma: no cover - compiled
+def _ewa(vm, c, Sig, means, n, Ks, W, H, eps2d, near, far, S):  # pragma: no cover - compiled
     """Camera-space centre, the EWA Jacobian at the clamped x/z, y/z, S = R Sigma R^T (into S) and the 2D
     covariance of one (camera, Gaussian) — projection.py's maths, shared by the forward and backward kernels.
     Outside [near, far] the depth used is 1 (the safe value culled Gaussians go through the maths with)."""
-    tx = R[0, 0] * mean[0] + R[0, 1] * mean[1] + R[0, 2] * mean[2] + R[0, 3]
-    ty = R[1, 0] * mean[0] + R[1, 1] * mean[1] + R[1, 2] * mean[2] + R[1, 3]
-    tz = R[2, 0] * mean[0] + R[2, 1] * mean[1] + R[2, 2] * mean[2] + R[2, 3]
+    tx = vm[c, 0, 0] * means[n, 0] + vm[c, 0, 1] * means[n, 1] + vm[c, 0, 2] * means[n, 2] + vm[c, 0, 3]
+    ty = vm[c, 1, 0] * means[n, 0] + vm[c, 1, 1] * means[n, 1] + vm[c, 1, 2] * means[n, 2] + vm[c, 1, 3]
+    tz = vm[c, 2, 0] * means[n, 0] + vm[c, 2, 1] * means[n, 1] + vm[c, 2, 2] * means[n, 2] + vm[c, 2, 3]
     z = tz if near <= tz <= far else 1.0
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    fx, fy, cx, cy = Ks[c, 0, 0], Ks[c, 1, 1], Ks[c, 0, 2], Ks[c, 1, 2]
     lxp = (W - cx) / fx + FOV_CLAMP * 0.5 * W / fx
     lxn = cx / fx + FOV_CLAMP * 0.5 * W / fx
     lyp = (H - cy) / fy + FOV_CLAMP * 0.5 * H / fy
@@ -371,13 +372,20 @@ def _ewa(R, Sig, mean, K, W, H, eps2d, near, far, S):  # pragma: no cover - comp
     xz = max(min(xr, lxp), -lxn)
     yz = max(min(yr, lyp), -lyn)
     j00, j02, j11, j12 = fx / z, -fx * xz / z, fy / z, -fy * yz / z
-    for i in range(3):
-        for j in range(3):
-            acc = 0.0
-            for k in range(3):
-                for m in range(3):
-                    acc += R[i, k] * Sig[k, m] * R[j, m]
-            S[i, j] = acc
+    # S = (R Sigma) R^T in two 27-term products (one 81-term sum per entry cost 3x the whole projection)
+    a00 = vm[c, 0, 0] * Sig[0, 0] + vm[c, 0, 1] * Sig[1, 0] + vm[c, 0, 2] * Sig[2, 0]
+    a01 = vm[c, 0, 0] * Sig[0, 1] + vm[c, 0, 1] * Sig[1, 1] + vm[c, 0, 2] * Sig[2, 1]
+    a02 = vm[c, 0, 0] * Sig[0, 2] + vm[c, 0, 1] * Sig[1, 2] + vm[c, 0, 2] * Sig[2, 2]
+    a10 = vm[c, 1, 0] * Sig[0, 0] + vm[c, 1, 1] * Sig[1, 0] + vm[c, 1, 2] * Sig[2, 0]
+    a11 = vm[c, 1, 0] * Sig[0, 1] + vm[c, 1, 1] * Sig[1, 1] + vm[c, 1, 2] * Sig[2, 1]
+    a12 = vm[c, 1, 0] * Sig[0, 2] + vm[c, 1, 1] * Sig[1, 2] + vm[c, 1, 2] * Sig[2, 2]
+    a20 = vm[c, 2, 0] * Sig[0, 0] + vm[c, 2, 1] * Sig[1, 0] + vm[c, 2, 2] * Sig[2, 0]
+    a21 = vm[c, 2, 0] * Sig[0, 1] + vm[c, 2, 1] * Sig[1, 1] + vm[c, 2, 2] * Sig[2, 1]
+    a22 = vm[c, 2, 0] * Sig[0, 2] + vm[c, 2, 1] * Sig[1, 2] + vm[c, 2, 2] * Sig[2, 2]
+    for j in range(3):
+        S[0, j] = a00 * vm[c, j, 0] + a01 * vm[c, j, 1] + a02 * vm[c, j, 2]
+        S[1, j] = a10 * vm[c, j, 0] + a11 * vm[c, j, 1] + a12 * vm[c, j, 2]
+        S[2, j] = a20 * vm[c, j, 0] + a21 * vm[c, j, 1] + a22 * vm[c, j, 2]
     sxx = j00 * j00 * S[0, 0] + 2 * j00 * j02 * S[0, 2] + j02 * j02 * S[2, 2] + eps2d
     syy = j11 * j11 * S[1, 1] + 2 * j11 * j12 * S[1, 2] + j12 * j12 * S[2, 2] + eps2d
     sxy = j00 * j11 * S[0, 1] + j00 * j12 * S[0, 2] + j02 * j11 * S[1, 2] + j02 * j12 * S[2, 2]
@@ -395,9 +403,8 @@ def _project_fwd(means, quats, scales, opac, use_opac, vm, Ks, W, H, eps2d, near
         Sig, S = Sig_a[n], S_a[n]
         _cov3d(quats, scales, n, Sig)
         for c in range(C):
-            R = vm[c]
             tx, ty, tz, z, _, _, _, _, _, _, sxx, sxy, syy, _, _ = _ewa(
-                R, Sig, means[n], Ks[c], W, H, eps2d, near, far, S)
+                vm, c, Sig, means, n, Ks, W, H, eps2d, near, far, S)
             depth[c, n] = tz
             in_depth = tz >= near and tz <= far
             m2d[c, n, 0] = Ks[c, 0, 0] * tx / z + Ks[c, 0, 2]
@@ -439,9 +446,8 @@ def _project_bwd(means, quats, scales, vm, Ks, W, H, eps2d, ok, v_m2d, v_con, v_
         for c in range(C):
             if not ok[c, n]:
                 continue
-            R = vm[c]
             tx, ty, _, z, xz, yz, j00, j02, j11, j12, sxx, sxy, syy, x_free, y_free = _ewa(
-                R, Sig, means[n], Ks[c], W, H, eps2d, -np.inf, np.inf, S)  # ok: in [near, far]
+                vm, c, Sig, means, n, Ks, W, H, eps2d, -np.inf, np.inf, S)  # ok: in [near, far]
             fx, fy = Ks[c, 0, 0], Ks[c, 1, 1]
             det = sxx * syy - sxy * sxy
             pa, pb, pc = syy / det, -sxy / det, sxx / det  # P = cov2d^-1
@@ -479,15 +485,14 @@ def _project_bwd(means, quats, scales, vm, Ks, W, H, eps2d, ok, v_m2d, v_con, v_
                 v_ty += v_yz / z
                 v_z -= v_yz * ty / (z * z)
             for k in range(3):
-                v_means[n, k] += R[0, k] * v_tx + R[1, k] * v_ty + R[2, k] * v_z
-            # v_Sigma += R^T v_S R
+                v_means[n, k] += vm[c, 0, k] * v_tx + vm[c, 1, k] * v_ty + vm[c, 2, k] * v_z
+            # v_Sigma += (R^T v_S) R, two 27-term products
             for i in range(3):
+                b0 = vm[c, 0, i] * vS[0, 0] + vm[c, 1, i] * vS[1, 0] + vm[c, 2, i] * vS[2, 0]
+                b1 = vm[c, 0, i] * vS[0, 1] + vm[c, 1, i] * vS[1, 1] + vm[c, 2, i] * vS[2, 1]
+                b2 = vm[c, 0, i] * vS[0, 2] + vm[c, 1, i] * vS[1, 2] + vm[c, 2, i] * vS[2, 2]
                 for j in range(3):
-                    acc = 0.0
-                    for k in range(3):
-                        for m in range(3):
-                            acc += R[k, i] * vS[k, m] * R[m, j]
-                    vSig[i, j] += acc
+                    vSig[i, j] += b0 * vm[c, 0, j] + b1 * vm[c, 1, j] + b2 * vm[c, 2, j]
         # Sigma = M M^T, M = Rq diag(s): v_M = 2 v_Sigma M; v_s_j = sum_i v_M_ij Rq_ij; v_Rq_ij = v_M_ij s_j
         r = _rotmat(qw, qx, qy, qz)
         for i in range(3):
@@ -619,7 +624,12 @@ def rasterize_numba(
     H, W = height, width
     means2d, conics, depths_cn, covars2d, radii_xy = _Project.apply(
         means, quats, scales, opacities, viewmats, Ks, (W, H, float(eps2d), float(near_plane), float(far_plane)))
-    col = gaussian_colors(means, colors, viewmats, sh_degree)  # [C, N, Dc]
+    if colors.ndim == 3:  # SH toward each camera, compiled (render/sh_numba.py)
+        from .sh_numba import sh_colors_cpu
+
+        col = sh_colors_cpu(sh_degree, means, colors, camera_centers(viewmats))  # [C, N, 3]
+    else:
+        col = gaussian_colors(means, colors, viewmats, sh_degree)  # [C, N, Dc]
     Dc = col.shape[-1]
     feats = torch.cat([col, depths_cn[..., None]], dim=-1) if render_depth else col
     opac_cn = opacities[None].expand(C, N).reshape(C * N)

@@ -75,3 +75,37 @@ def test_degree_from_bases():
     assert [sh_degree_from_bases(k) for k in (1, 4, 9, 16)] == [0, 1, 2, 3]
     with pytest.raises(ValueError):
         sh_degree_from_bases(5)
+
+
+@pytest.mark.parametrize("degree", [0, 1, 2, 3])
+def test_compiled_sh_colors_equal_torch_path(degree):
+    """render.sh_numba (the numba backend's colours) against sh_to_color toward each camera centre: values and
+    gradients to means and coefficients, with clamped colours and coefficients beyond the degree present."""
+    from fastflowgs.render.sh_numba import sh_colors_cpu
+
+    g = torch.Generator().manual_seed(10 + degree)
+    means = torch.randn(300, 3, generator=g, dtype=torch.float64, requires_grad=True)
+    co = 0.6 * torch.randn(300, 16, 3, generator=g, dtype=torch.float64)
+    co[:, 0] *= 4  # so that some colours clamp at every degree
+    co.requires_grad_(True)
+    centers = 3 * torch.randn(4, 3, generator=g, dtype=torch.float64)
+    upstream = torch.randn(4, 300, 3, generator=g, dtype=torch.float64)
+    ref = sh_to_color(degree, means[None] - centers[:, None], co[None])
+    assert 0.01 < float((ref == 0).double().mean()) < 0.5  # both sides of the clamp are exercised
+    ref_gm, ref_gc = torch.autograd.grad(ref, (means, co), upstream, allow_unused=True)
+    got = sh_colors_cpu(degree, means, co, centers)
+    gm, gc = torch.autograd.grad(got, (means, co), upstream)
+    torch.testing.assert_close(got, ref, atol=1e-12, rtol=0)
+    torch.testing.assert_close(gm, torch.zeros_like(means) if ref_gm is None else ref_gm, atol=1e-12, rtol=0)
+    torch.testing.assert_close(gc, ref_gc, atol=1e-12, rtol=0)
+    small = (means[:12].detach().clone().requires_grad_(True), co[:12].detach().clone().requires_grad_(True))
+    assert torch.autograd.gradcheck(lambda m, c: sh_colors_cpu(degree, m, c, centers), small)
+
+
+def test_compiled_sh_colors_reject_bad_input():
+    from fastflowgs.render.sh_numba import sh_colors_cpu
+
+    with pytest.raises(ValueError, match="needs 9 SH coefficients"):
+        sh_colors_cpu(2, torch.zeros(3, 3), torch.zeros(3, 4, 3), torch.zeros(1, 3))
+    with pytest.raises(ValueError, match="0..3"):
+        sh_colors_cpu(4, torch.zeros(3, 3), torch.zeros(3, 25, 3), torch.zeros(1, 3))
