@@ -39,6 +39,7 @@ from fastflowgs.scene.init import (
     backproject,
     cache_path,
     default_cache_dir,
+    fineness_ratio,
     finest_observations,
     load_cache,
     save_cache,
@@ -85,6 +86,10 @@ DEFAULT_CONFIG: dict = {
     # where the views disagree; 0.3 / 0.6 beat 0.6 / 0.45 by 0.23 dB on seeds 907, 5150, 311 and 0.20 dB on 4242, 777
     "static_opacity": 0.3,
     "static_scale": 0.6,
+    # where finer observations of the same surface exist, they dominate the blend: a surfel starts at static_opacity x
+    # (its footprint / the finest footprint among its 64 nearest within 5 footprints) ^ -static_fine_weight; 1.5 beat
+    # uniform opacity by +0.15 dB (seeds 907, 5150) and +0.12 to +0.22 dB (311, 4242, 777, 8123: unseen by the choice)
+    "static_fine_weight": 1.5,
     "static_lr_scale": 0.1,  # means lr = 1.6e-4 * static_lr_scale (m): depth-initialised points barely move
     # dynamic layer (t = 0)
     "dynamic_stride": 1,
@@ -115,7 +120,8 @@ DEFAULT_CONFIG: dict = {
 }
 # Config keys that shape the t = 0 state (and so its cache key); everything else may differ between methods.
 INIT_KEYS = ("seed", "sh_degree", "static_stride", "static_max_points", "static_max_depth", "static_init_iters",
-             "static_batch", "static_opacity", "static_from_init", "static_finest", "static_surfels", "static_scale",
+             "static_batch", "static_opacity", "static_fine_weight",
+             "static_from_init", "static_finest", "static_surfels", "static_scale",
              "static_lr_scale",
              "dynamic_stride",
              "dynamic_max_points",
@@ -176,6 +182,9 @@ class GaussianStreamingMethod:
             raise MethodConfigError(f"config 'views_per_iter' must be a non-negative integer, got {vpi!r}")
         if not isinstance(ratio, int | float) or isinstance(ratio, bool) or not (ratio == 0 or ratio >= 1):
             raise MethodConfigError(f"config 'bucket_ratio' must be 0 (one bucket) or >= 1, got {ratio!r}")
+        fw = cfg["static_fine_weight"]
+        if not isinstance(fw, int | float) or isinstance(fw, bool) or not (math.isfinite(fw) and fw >= 0):
+            raise MethodConfigError(f"config 'static_fine_weight' must be a number >= 0, got {fw!r}")
         if not isinstance(cfg["sh_degree"], int) or not 0 <= cfg["sh_degree"] <= 3:
             raise MethodConfigError(f"config 'sh_degree' must be 0..3, got {cfg['sh_degree']!r}")
         dev = torch.device(device)
@@ -477,13 +486,17 @@ class GaussianStreamingMethod:
             fine = finest_observations(p, f)
             p, c, f, nr = p[fine], c[fine], f[fine], [x[fine] for x in nr]
         keep = subsample(len(p), cfg["static_max_points"], rng)
+        opacity = cfg["static_opacity"]
+        if cfg["static_fine_weight"]:
+            ratio = fineness_ratio(p[keep], f[keep])
+            opacity = np.clip(opacity * ratio ** -float(cfg["static_fine_weight"]), 0.02, 0.9)
         if surfels:  # flat splats on the surface each pixel saw (normals of the train views)
             self.static = init_surfels(p[keep], c[keep], nr[0][keep], nr[1][keep], f[keep], cfg["sh_degree"],
-                                       instance=0, opacity=cfg["static_opacity"], scale=cfg["static_scale"],
+                                       instance=0, opacity=opacity, scale=cfg["static_scale"],
                                        device=self.device, dtype=self.dtype)
         else:
             self.static = init_from_points(p[keep], c[keep], cfg["sh_degree"], instance=0,
-                                           opacity=cfg["static_opacity"], max_scale=f[keep] * cfg["static_scale"],
+                                           opacity=opacity, max_scale=f[keep] * cfg["static_scale"],
                                            device=self.device, dtype=self.dtype)
         sky_px = [self.image(cam, 0)[torch.as_tensor(self.mask(cam, 0) == SKY_ID, device=self.device)]
                   for cam in cams]

@@ -175,7 +175,7 @@ def knn_scales(points: np.ndarray, k: int = 3, min_scale: float = 1e-4) -> np.nd
 
 
 def init_from_points(points: np.ndarray, colors: np.ndarray, sh_degree: int = 1, *, instance: int = 0,
-                     opacity: float = 0.1, max_scale: np.ndarray | float | None = None, k: int = 3,
+                     opacity: float | np.ndarray = 0.1, max_scale: np.ndarray | float | None = None, k: int = 3,
                      device: str | torch.device = "cpu", dtype: torch.dtype = torch.float32) -> GaussianSet:
     """Isotropic Gaussians at coloured points, scale from the kNN distance (clipped to ``max_scale``).
 
@@ -226,7 +226,7 @@ def rotmat_to_quat(R: np.ndarray) -> np.ndarray:
 
 
 def init_surfels(points: np.ndarray, colors: np.ndarray, normals: np.ndarray, rays: np.ndarray,
-                 footprint: np.ndarray, sh_degree: int = 1, *, instance: int = 0, opacity: float = 0.1,
+                 footprint: np.ndarray, sh_degree: int = 1, *, instance: int = 0, opacity: float | np.ndarray = 0.1,
                  scale: float = 0.6, thickness: float = 0.1, max_stretch: float = 4.0,
                  device: str | torch.device = "cpu", dtype: torch.dtype = torch.float32) -> GaussianSet:
     """Flat Gaussians lying on the surface each back-projected pixel saw (a splat per pixel, no gaps).

@@ -1,4 +1,5 @@
-"""The compiled CPU backend: EWA projection, binning and compositing in numba (backwards written out), SH in torch.
+"""The compiled CPU backend: EWA projection, SH colours (`sh_numba.py`), binning and compositing in numba, backwards
+written out.
 
 Same rules and outputs as the pure-PyTorch backend (`cpu.py`, the reference every rule test runs on):
 the candidate pixel box of a Gaussian is gsplat's tile rectangle intersected with its opacity-aware

@@ -3,8 +3,8 @@
 Same formula as `render.sh.sh_to_color` toward each camera centre (the reference the tests compare it with, values
 and gradients): colour = clamp_min(sum_k Y_k(d / |d|) c_k + 0.5, 0) with d = mean - centre, the norm clamped at
 1e-12, gradients to the coefficients and, through the directions, to the means. In torch this is ~40 small ops
-forward and twice as many in autograd, run for every render of every optimisation step: 3.3 ms per step on tiny's
-dynamic layer (3 000 Gaussians, 4 views), a tenth of that here (`benchmarks/bench_render.py`).
+forward and twice as many in autograd, run for every render of every optimisation step: forward + backward for tiny's
+dynamic layer (3 000 Gaussians, 4 views) 2.6 ms in torch, 0.85 ms here (`benchmarks/bench_losses.py`).
 """
 
 from __future__ import annotations

@@ -97,6 +97,23 @@ def finest_observations(points: np.ndarray, footprint: np.ndarray, min_fine: int
     return keep
 
 
+def fineness_ratio(points: np.ndarray, footprint: np.ndarray, radius: float = 5.0, k: int = 64) -> np.ndarray:
+    """[N] >= 1: a point's footprint over the finest footprint among its ``k`` nearest points (itself included) that
+    lie within ``radius`` x its own footprint; 1 where no neighbour saw the surface finer. points [N, 3], footprint [N]
+    (m)."""
+    from scipy.spatial import cKDTree
+
+    assert points.shape == (len(footprint), 3), (points.shape, footprint.shape)
+    if len(points) == 0:
+        return np.ones(0)
+    k = min(k, len(points))
+    dist, idx = cKDTree(points).query(points, k=k)
+    dist, idx = dist.reshape(len(points), k), idx.reshape(len(points), k)
+    near = dist <= radius * footprint[:, None]
+    finest = np.where(near, footprint[idx], np.inf).min(axis=1)
+    return footprint / np.minimum(finest, footprint)
+
+
 class ContentHasher:
     """Incremental SHA-256 over config, camera matrices and image arrays (dtype, shape and bytes)."""
 

@@ -50,6 +50,22 @@ def test_finest_observations_drops_coarse_duplicates_only():
     assert keep[:400].all() and not keep[400] and keep[401]
 
 
+def test_fineness_ratio_equals_brute_force():
+    from fastflowgs.scene.init import fineness_ratio
+
+    rng = np.random.default_rng(4)
+    pts = rng.random((300, 3)) * [4, 4, 0.1]
+    foot = np.exp(rng.normal(-2.5, 0.8, 300))
+    got = fineness_ratio(pts, foot, radius=3.0, k=300)  # every point a neighbour candidate: the brute force
+    d = np.linalg.norm(pts[:, None] - pts[None], axis=-1)
+    ref = foot / np.where(d <= 3.0 * foot[:, None], foot[None], np.inf).min(axis=1)
+    np.testing.assert_allclose(got, ref, rtol=1e-12)
+    assert (got >= 1).all() and (got > 1).mean() > 0.3
+    # k caps the neighbourhood: with k = 1 only the point itself is seen
+    np.testing.assert_array_equal(fineness_ratio(pts, foot, radius=3.0, k=1), 1.0)
+    assert fineness_ratio(np.zeros((0, 3)), np.zeros(0)).shape == (0,)
+
+
 def test_rotmat_to_quat_matches_scipy_and_the_renderer():
     from scipy.spatial.transform import Rotation
 

@@ -187,7 +187,8 @@ def test_bad_config_is_one_clear_error():
         GaussianStreamingMethod({"bucket_ratio": 0.5})
     with pytest.raises(MethodConfigError, match="views_per_iter"):
         GaussianStreamingMethod({"views_per_iter": -2})
-    for key, bad in (("static_batch", 0), ("static_sh_batch", 1.5)):
+    for key, bad in (("static_batch", 0), ("static_sh_batch", 1.5), ("static_fine_weight", -1),
+                     ("static_fine_weight", float("nan")), ("static_fine_weight", "1")):
         with pytest.raises(MethodConfigError, match=key):
             GaussianStreamingMethod({key: bad})
     if not torch.cuda.is_available():
@@ -220,11 +221,15 @@ def test_static_surfels_lie_on_the_train_views_surfaces(seq, tmp_path):
         hits += int(ok.sum())
         agree += int((cos > 0.99).sum())
     assert hits > 100 and agree / hits > 0.95
+    # surfels with finer observations of their surface nearby start fainter (static_fine_weight), none above the base
+    op = m.static.opacities().detach()
+    assert bool((op <= m.config["static_opacity"] + 1e-6).all()) and float((op < 0.9 * 0.3).double().mean()) > 0.05
 
-    iso = GaussianStreamingMethod({**cfg, "static_surfels": False})
+    iso = GaussianStreamingMethod({**cfg, "static_surfels": False, "static_fine_weight": 0})
     iso.initialize(DataGate(seq).view)
     si = iso.static.scales().detach()
     assert torch.allclose(si[:, 0], si[:, 2]) and torch.allclose(si[:, 0], si[:, 1])
+    torch.testing.assert_close(iso.static.opacities().detach(), torch.full((len(iso.static),), 0.3), atol=1e-6, rtol=0)
 
 
 def test_static_init_without_normals_falls_back_to_isotropic(tiny_root, tmp_path):
