@@ -373,7 +373,7 @@ def _ewa(vm, c, Sig, means, n, Ks, W, H, eps2d, near, far, S):  # pragma: no cov
     xz = max(min(xr, lxp), -lxn)
     yz = max(min(yr, lyp), -lyn)
     j00, j02, j11, j12 = fx / z, -fx * xz / z, fy / z, -fy * yz / z
-    # S = (R Sigma) R^T in two 27-term products (one 81-term sum per entry cost 3x the whole projection)
+    # S = (R Sigma) R^T: two 3x3 products, 54 multiply-adds where a 4-deep sum per entry took 162
     a00 = vm[c, 0, 0] * Sig[0, 0] + vm[c, 0, 1] * Sig[1, 0] + vm[c, 0, 2] * Sig[2, 0]
     a01 = vm[c, 0, 0] * Sig[0, 1] + vm[c, 0, 1] * Sig[1, 1] + vm[c, 0, 2] * Sig[2, 1]
     a02 = vm[c, 0, 0] * Sig[0, 2] + vm[c, 0, 1] * Sig[1, 2] + vm[c, 0, 2] * Sig[2, 2]
