@@ -99,7 +99,9 @@ def finest_view(seq, t: int = 0) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     what the observations hold where they are finer than the test view."""
     from scipy.ndimage import map_coordinates
 
-    views = [c for s in ("train", "init") for c in seq.cameras(split=s) if c.exists_at(t)]
+    # each view's layers decoded once, not once per test camera
+    views = [(c, seq.depth(c, t), seq.mask(c, t) == 0, seq.rgb(c, t).astype(np.float64) / 255.0)
+             for s in ("train", "init") for c in seq.cameras(split=s) if c.exists_at(t)]
     out = {}
     for cam in seq.cameras(split="test"):
         if not cam.exists_at(t):
@@ -108,17 +110,15 @@ def finest_view(seq, t: int = 0) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         v, u = np.nonzero(np.isfinite(dep))
         pts = cam.unproject(np.stack([u + 0.5, v + 0.5], -1), dep[v, u], t)
         best, col = np.full(len(pts), np.inf), np.zeros((len(pts), 3))
-        for c in views:
+        for c, d, static, rgb in views:
             uv, z = c.project(pts, t)
             cu, cv = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
             inside = (z > 0) & (cu >= 0) & (cv >= 0) & (cu < c.width) & (cv < c.height)
             seen = np.zeros(len(pts), bool)
-            d = seq.depth(c, t)
-            seen[inside] = (np.abs(d[cv[inside], cu[inside]] - z[inside]) < 0.05 * z[inside]) & (
-                seq.mask(c, t)[cv[inside], cu[inside]] == 0)
+            seen[inside] = (np.abs(d[cv[inside], cu[inside]] - z[inside]) < 0.05 * z[inside]) & static[
+                cv[inside], cu[inside]]
             f = z / c.K(t)[0, 0]
             better = seen & (f < best)
-            rgb = seq.rgb(c, t).astype(np.float64) / 255.0
             col[better] = np.stack([map_coordinates(rgb[..., k], [uv[better, 1] - 0.5, uv[better, 0] - 0.5], order=1,
                                                     mode="nearest") for k in range(3)], -1)
             best[better] = f[better]
