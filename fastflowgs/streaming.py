@@ -32,7 +32,7 @@ from fastflowgs.gaussians.model import PARAM_NAMES, GaussianSet, init_from_point
 from fastflowgs.gaussians.ply import save_ply
 from fastflowgs.optim.adam import DEFAULT_LRS, GaussianOptimizer, exponential_lr
 from fastflowgs.optim.densify import DensifyStrategy, clone_gaussians, split_gaussians
-from fastflowgs.optim.losses import photometric_loss, psnr
+from fastflowgs.optim.losses import depth_loss, photometric_loss, psnr
 from fastflowgs.render import RenderOutput
 from fastflowgs.scene.init import (
     ContentHasher,
@@ -91,6 +91,11 @@ DEFAULT_CONFIG: dict = {
     # uniform opacity by +0.15 dB (seeds 907, 5150) and +0.12 to +0.22 dB (311, 4242, 777, 8123: unseen by the choice)
     "static_fine_weight": 1.5,
     "static_lr_scale": 0.1,  # means lr = 1.6e-4 * static_lr_scale (m): depth-initialised points barely move
+    # weight of the depth term of the static fit at t = 0: mean |D - D_view| / D_view (clipped at 1) over the static
+    # pixels the layer covers, D the layer's expected depth, D_view the train / init view's depth (the range sensor
+    # the static layer is built from); 1.0 beat 0 by +0.37 dB of test-view PSNR at t = 0 (tiny seeds 907, 5150, where
+    # 0.5 / 2 gave +0.34 / +0.27), +0.38 dB on 311, 4242, 777, 8123 and +0.62 dB on 2718, 1618 (unseen by the choice)
+    "static_depth_weight": 1.0,
     # dynamic layer (t = 0)
     "dynamic_stride": 1,
     "dynamic_max_points": 1_200,  # per instance
@@ -120,7 +125,7 @@ DEFAULT_CONFIG: dict = {
 }
 # Config keys that shape the t = 0 state (and so its cache key); everything else may differ between methods.
 INIT_KEYS = ("seed", "sh_degree", "static_stride", "static_max_points", "static_max_depth", "static_init_iters",
-             "static_batch", "static_opacity", "static_fine_weight",
+             "static_batch", "static_opacity", "static_fine_weight", "static_depth_weight",
              "static_from_init", "static_finest", "static_surfels", "static_scale",
              "static_lr_scale",
              "dynamic_stride",
@@ -182,9 +187,10 @@ class GaussianStreamingMethod:
             raise MethodConfigError(f"config 'views_per_iter' must be a non-negative integer, got {vpi!r}")
         if not isinstance(ratio, int | float) or isinstance(ratio, bool) or not (ratio == 0 or ratio >= 1):
             raise MethodConfigError(f"config 'bucket_ratio' must be 0 (one bucket) or >= 1, got {ratio!r}")
-        fw = cfg["static_fine_weight"]
-        if not isinstance(fw, int | float) or isinstance(fw, bool) or not (math.isfinite(fw) and fw >= 0):
-            raise MethodConfigError(f"config 'static_fine_weight' must be a number >= 0, got {fw!r}")
+        for key in ("static_fine_weight", "static_depth_weight"):
+            w = cfg[key]
+            if not isinstance(w, int | float) or isinstance(w, bool) or not (math.isfinite(w) and w >= 0):
+                raise MethodConfigError(f"config {key!r} must be a number >= 0, got {w!r}")
         if not isinstance(cfg["sh_degree"], int) or not 0 <= cfg["sh_degree"] <= 3:
             raise MethodConfigError(f"config 'sh_degree' must be 0..3, got {cfg['sh_degree']!r}")
         dev = torch.device(device)
@@ -297,6 +303,15 @@ class GaussianStreamingMethod:
         if key not in self._images:
             rgb = self.data.rgb(cam, t)
             self._images[key] = torch.as_tensor(rgb, device=self.device).to(self.dtype) / 255.0
+        return self._images[key]
+
+    def depth(self, cam, t: int) -> Tensor:
+        """Train / init view z-depth (m) as float ``[H, W]`` on the method's device, +inf where no surface
+        (memoised per frame)."""
+        key = ("depth", cam.id, t)
+        if key not in self._images:
+            d = np.asarray(self.data.depth(cam, t))
+            self._images[key] = torch.as_tensor(d, device=self.device).to(self.dtype)
         return self._images[key]
 
     def mask(self, cam, t: int) -> np.ndarray:
@@ -512,7 +527,8 @@ class GaussianStreamingMethod:
         sky_opt = torch.optim.Adam([self.sky.logits.requires_grad_(True)], lr=cfg["sky_lr"])
         groups = self._size_groups(cams)
         for it in range(iters):
-            loss = self._static_loss(self._static_views(groups, it, cfg["static_batch"]), 0)
+            loss = self._static_loss(self._static_views(groups, it, cfg["static_batch"]), 0,
+                                     depth_weight=float(cfg["static_depth_weight"]))
             opt.zero_grad()
             sky_opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -522,9 +538,10 @@ class GaussianStreamingMethod:
         self.sky.logits = self.sky.logits.detach()
         self.static.requires_grad_(False)
 
-    def _static_loss(self, views: list, t: int) -> Tensor:
+    def _static_loss(self, views: list, t: int, depth_weight: float = 0.0) -> Tensor:
         """Photometric loss of static + sky on the non-instance pixels of full views (dynamic layer composited,
-        detached) — the objective of the static fit at t = 0 and of the SH-only updates."""
+        detached) — the objective of the static fit at t = 0 (with ``depth_weight`` x the depth term) and of the
+        SH-only updates."""
         w, h = views[0].size
         vm, ks = camera_tensors(views, [t] * len(views), None, self.device, self.dtype)
         st = render_layer(self.static, vm, ks, w, h)
@@ -534,7 +551,12 @@ class GaussianStreamingMethod:
         comp = composite_layers(dy.colors, dy.alphas, layer_depth(dy), st.colors, st.alphas, layer_depth(st), sky)
         gt = torch.stack([self.image(c, t) for c in views])
         bg = torch.as_tensor(np.stack([~self.foreground(c, t) for c in views]), device=self.device)
-        return photometric_loss(comp, gt, bg)
+        loss = photometric_loss(comp, gt, bg)
+        if depth_weight:
+            d_view = torch.stack([self.depth(c, t) for c in views])
+            loss = loss + depth_weight * depth_loss(st.depths[..., 0], st.alphas[..., 0].detach(), d_view,
+                                                    bg & (d_view < self.config["static_max_depth"]))
+        return loss
 
     def _init_dynamic(self) -> None:
         cfg = self.config

@@ -144,6 +144,21 @@ def photometric_loss(pred: Tensor, gt: Tensor, mask: Tensor | None = None, lambd
     return (1 - lambda_ssim) * l1 + lambda_ssim * (1 - masked_mean(ssim_map(pred, gt), mask))
 
 
+def depth_loss(depth: Tensor, alpha: Tensor, ref: Tensor, mask: Tensor, min_alpha: float = 1e-3) -> Tensor:
+    """Mean relative depth error ``|D - D_ref| / D_ref``, clipped at 1, over the pixels of ``mask`` where the
+    reference is finite and positive and the layer covers the pixel (alpha > ``min_alpha``; elsewhere its expected
+    depth is undefined). depth (rendered, expected), alpha, ref [C, H, W]; mask bool [C, H, W]; 0 when none counts.
+
+    The clip keeps a Gaussian seen against a far background from dominating; relative, so near and far surfaces
+    weigh alike."""
+    assert depth.shape == alpha.shape == ref.shape == mask.shape and depth.ndim == 3, (
+        depth.shape, alpha.shape, ref.shape, mask.shape)
+    ok = mask & torch.isfinite(ref) & (ref > 0) & (alpha > min_alpha)
+    safe = torch.where(ok, ref, torch.ones_like(ref))
+    rel = ((torch.where(ok, depth, safe) - safe).abs() / safe).clamp_max(1.0)
+    return masked_mean(rel, ok)
+
+
 def psnr(pred: Tensor, gt: Tensor, mask: Tensor | None = None) -> float:
     """PSNR in dB (data range 1) over all pixels or ``mask [C, H, W]``; capped at 100 dB; NaN for an empty mask."""
     err = ((pred.detach() - gt) ** 2).mean(dim=-1)

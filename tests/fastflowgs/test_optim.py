@@ -12,6 +12,7 @@ from fastflowgs.optim import (
     DensifyStrategy,
     GaussianOptimizer,
     clone_gaussians,
+    depth_loss,
     exponential_lr,
     photometric_loss,
     psnr,
@@ -48,6 +49,38 @@ def test_photometric_loss_masked_value():
     b2[0, 14:] = 0.0
     assert float(photometric_loss(a, b, mask)) == pytest.approx(float(photometric_loss(a, b2, mask)), rel=1e-6)
     assert psnr(a, a) == 100.0
+
+
+def test_depth_loss_against_a_per_pixel_loop():
+    """Mean of min(|D - D_ref| / D_ref, 1) over mask & finite positive reference & alpha > 1e-3; its gradient."""
+    rng = np.random.default_rng(7)
+    shape = (2, 9, 13)
+    depth = torch.tensor(rng.uniform(0.5, 30, shape), requires_grad=True)
+    ref = rng.uniform(1, 20, shape)
+    ref[0, 0, :5] = np.inf  # sky
+    ref[1, 2, :3] = 0.0  # no reading
+    ref[1, 3, 4] = -1.0
+    alpha = rng.uniform(0, 1, shape)
+    alpha[0, 4, :] = 1e-4  # the layer does not cover these pixels
+    mask = rng.random(shape) > 0.2
+    loss = depth_loss(depth, torch.tensor(alpha), torch.tensor(ref), torch.tensor(mask))
+    vals, grads = [], np.zeros(shape)
+    d = depth.detach().numpy()
+    for idx in np.ndindex(*shape):
+        if mask[idx] and np.isfinite(ref[idx]) and ref[idx] > 0 and alpha[idx] > 1e-3:
+            rel = abs(d[idx] - ref[idx]) / ref[idx]
+            vals.append(min(rel, 1.0))
+            grads[idx] = np.sign(d[idx] - ref[idx]) / ref[idx] if rel < 1.0 else 0.0
+    assert len(vals) > 100 and any(v == 1.0 for v in vals)  # some errors clip
+    assert float(loss) == pytest.approx(float(np.mean(vals)), rel=1e-12)
+    loss.backward()
+    np.testing.assert_allclose(depth.grad.numpy(), grads / len(vals), rtol=1e-12, atol=1e-15)
+    assert torch.isfinite(depth.grad).all()
+    # nothing counts: zero, and a zero gradient
+    none = depth_loss(depth, torch.zeros(shape, dtype=torch.float64), torch.tensor(ref), torch.tensor(mask))
+    assert float(none) == 0.0
+    with pytest.raises(AssertionError):
+        depth_loss(depth, torch.tensor(alpha), torch.tensor(ref[:1]), torch.tensor(mask))
 
 
 def _set(n: int, seed: int = 0) -> GaussianSet:

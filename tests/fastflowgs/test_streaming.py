@@ -188,7 +188,9 @@ def test_bad_config_is_one_clear_error():
     with pytest.raises(MethodConfigError, match="views_per_iter"):
         GaussianStreamingMethod({"views_per_iter": -2})
     for key, bad in (("static_batch", 0), ("static_sh_batch", 1.5), ("static_fine_weight", -1),
-                     ("static_fine_weight", float("nan")), ("static_fine_weight", "1")):
+                     ("static_fine_weight", float("nan")), ("static_fine_weight", "1"),
+                     ("static_depth_weight", -0.5), ("static_depth_weight", float("inf")),
+                     ("static_depth_weight", None)):
         with pytest.raises(MethodConfigError, match=key):
             GaussianStreamingMethod({key: bad})
     if not torch.cuda.is_available():
@@ -230,6 +232,31 @@ def test_static_surfels_lie_on_the_train_views_surfaces(seq, tmp_path):
     si = iso.static.scales().detach()
     assert torch.allclose(si[:, 0], si[:, 2]) and torch.allclose(si[:, 0], si[:, 1])
     torch.testing.assert_close(iso.static.opacities().detach(), torch.full((len(iso.static),), 0.3), atol=1e-6, rtol=0)
+
+
+def test_static_fit_depth_term_follows_the_train_views_depth(seq):
+    """With static_depth_weight the static fit keeps the layer's expected depth on the views' depth: the relative depth
+    error over the train / init views is lower than the same fit without the term, and the term is part of the loss."""
+    from fastflowgs.optim.losses import depth_loss
+    from fastflowgs.scene.layers import camera_tensors, render_layer
+
+    cfg = {**FAST, "static_init_iters": 60, "dynamic_init_iters": 0, "init_frame_iters": 0, "init_cache": "off"}
+    errs = {}
+    for w in (0.0, 1.0):
+        m = GaussianStreamingMethod({**cfg, "static_depth_weight": w})
+        m.initialize(DataGate(seq).view)
+        cams = m.train_cameras(0) + m._init_cameras()
+        vm, ks = camera_tensors(cams, [0] * len(cams), None, m.device, m.dtype)
+        with torch.no_grad():
+            out = render_layer(m.static, vm, ks, *cams[0].size)
+        bg = torch.as_tensor(np.stack([~m.foreground(c, 0) for c in cams]))
+        ref = torch.stack([m.depth(c, 0) for c in cams])
+        errs[w] = float(depth_loss(out.depths[..., 0], out.alphas[..., 0], ref, bg))
+        if w:  # the loss the fit minimised carries the weighted depth term
+            views = cams[:2]
+            photo = float(m._static_loss(views, 0))
+            assert float(m._static_loss(views, 0, depth_weight=1.0)) > photo
+    assert errs[1.0] < 0.8 * errs[0.0], errs
 
 
 def test_static_init_without_normals_falls_back_to_isotropic(tiny_root, tmp_path):
