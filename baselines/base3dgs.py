@@ -18,4 +18,5 @@ class Base3DGS(GaussianStreamingMethod):
     name = "base3dgs"
     display_name = "3DGS-Base"
     description = ("previous frame's dynamic Gaussians, standard 3DGS finetune (masked 0.8 L1 + 0.2 D-SSIM), "
-                   "no position prediction; static layer SH-only, skybox")
+                   "no position prediction; static layer from the train / init views' depth at t = 0 (range sensor), "
+                   "SH-only after; skybox")

@@ -62,7 +62,8 @@ class FastFlowGS(GaussianStreamingMethod):
 
     name = "fastflowgs"
     display_name = "FastFlowGS"
-    description = "multi-level tracks -> association -> weighted triangulation -> Kalman fusion -> finetune"
+    description = ("multi-level tracks -> association -> weighted triangulation -> Kalman fusion -> finetune; "
+                   "static layer from the train / init views' depth at t = 0 (range sensor)")
 
     @classmethod
     def default_config(cls) -> dict:

@@ -5,9 +5,10 @@ Two goldens under tests/monaco4d/golden/:
 - ``fixture.json``: the test-written GT of test_eval_fixtures (numpy + OpenCV only), so it pins the
   metrics independently of the synthetic generator. Always enforced.
 - ``tiny.json``: the generator's ``tiny`` preset (the ``tiny_root`` fixture, seed 7) with a seeded
-  blur+noise submission. The GT's content digest is stored beside the numbers; if the generator's
-  output changed, the test skips with the regeneration command (fixture.json still guards the
-  metrics), otherwise the numbers must match.
+  blur+noise submission. The numbers must match whatever the machine: the GT's content digest is
+  stored beside them, but it also covers the train views, which the scores do not read, and it has
+  moved with a machine's libraries twice while every score stayed identical; so a changed digest only
+  adds the regeneration hint to a failure, it never skips the comparison.
 
 An intended metric change bumps METRIC_VERSION, updates these files and docs/metrics.md's changelog:
 ``python tests/monaco4d/test_eval_golden.py --update``.
@@ -119,10 +120,14 @@ def test_golden_fixture(tmp_path):
 
 def test_golden_tiny(tiny_root, tmp_path):
     golden = json.loads((GOLDEN / "tiny.json").read_text())
-    if gt_digest(tiny_root) != golden["gt_digest"]:
-        pytest.skip("the synthetic generator's tiny output changed since tiny.json was made; "
-                    "regenerate: python tests/monaco4d/test_eval_golden.py --update")
-    compare(evaluate(tiny_case(tiny_root, tmp_path), tiny_root), golden)
+    try:
+        compare(evaluate(tiny_case(tiny_root, tmp_path), tiny_root), golden)
+    except AssertionError as e:
+        if gt_digest(tiny_root) != golden["gt_digest"]:
+            raise AssertionError(f"{e}; the synthetic generator's tiny output changed since tiny.json was made: if "
+                                 "the generator change is intended, regenerate: "
+                                 "python tests/monaco4d/test_eval_golden.py --update") from e
+        raise
 
 
 def test_changelog_mentions_current_metric_version():
