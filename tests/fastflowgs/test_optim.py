@@ -77,8 +77,10 @@ def test_depth_loss_against_a_per_pixel_loop():
     np.testing.assert_allclose(depth.grad.numpy(), grads / len(vals), rtol=1e-12, atol=1e-15)
     assert torch.isfinite(depth.grad).all()
     # nothing counts: zero, and a zero gradient
+    depth.grad = None
     none = depth_loss(depth, torch.zeros(shape, dtype=torch.float64), torch.tensor(ref), torch.tensor(mask))
-    assert float(none) == 0.0
+    none.backward()
+    assert float(none) == 0.0 and not depth.grad.any()
     with pytest.raises(AssertionError):
         depth_loss(depth, torch.tensor(alpha), torch.tensor(ref[:1]), torch.tensor(mask))
 
