@@ -493,7 +493,7 @@ class GaussianStreamingMethod:
         parts = []
         for i, cam in enumerate(cams):
             m = self.mask(cam, 0)
-            parts.append(backproject(cam, 0, self.data.rgb(cam, 0), np.asarray(self.data.depth(cam, 0)), m == 0,
+            parts.append(backproject(cam, 0, self.data.rgb(cam, 0), self.depth(cam, 0).cpu().numpy(), m == 0,
                                      stride=cfg["static_stride"], max_depth=cfg["static_max_depth"],
                                      normals=normals[i] if surfels else None))
         p, c, f, *nr = (np.concatenate(x) for x in zip(*parts, strict=True))
@@ -569,7 +569,7 @@ class GaussianStreamingMethod:
                 m = self.mask(cam, 0)
                 if not (m == inst).any():
                     continue
-                p, c, f = backproject(cam, 0, self.data.rgb(cam, 0), np.asarray(self.data.depth(cam, 0)), m == inst,
+                p, c, f = backproject(cam, 0, self.data.rgb(cam, 0), self.depth(cam, 0).cpu().numpy(), m == inst,
                                       stride=cfg["dynamic_stride"])
                 pts.append(p), cols.append(c), foot.append(f)
             if not pts:
